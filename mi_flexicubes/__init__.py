@@ -1,0 +1,23 @@
+"""mi_flexicubes: FlexiCubes isosurface extraction in Dr.Jit, for Mitsuba 3.
+
+Shen et al., "Flexible Isosurface Extraction for Gradient-Based Mesh
+Optimization", SIGGRAPH 2023. See ``docs/algorithm.md`` for the equations and
+``docs/architecture.md`` for the modules.
+
+Importing the package prepares Dr.Jit to load a libLLVM >= 17 (see
+:mod:`mi_flexicubes.variant`); select a variant with :func:`select_variant`
+(or let :class:`FlexiCubes` pick one) before building arrays.
+"""
+
+from .variant import _prepare_llvm_path
+
+_prepare_llvm_path()
+
+from .flexicubes import FlexiCubes  # noqa: E402
+from .kaolin_layout import from_kaolin_layout, to_kaolin_layout  # noqa: E402
+from .mesh import FlexiCubesMesh  # noqa: E402
+from .variant import check_llvm, select_variant  # noqa: E402
+
+__all__ = ["FlexiCubes", "FlexiCubesMesh", "from_kaolin_layout", "to_kaolin_layout",
+           "select_variant", "check_llvm"]
+__version__ = "0.1.0"

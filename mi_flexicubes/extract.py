@@ -1,0 +1,339 @@
+r"""FlexiCubes surface extraction on a regular grid, as whole-array Dr.Jit code.
+
+This module is a pure function of flat arrays (:func:`extract_surface`); the
+user-facing checks and layouts live in :mod:`mi_flexicubes.flexicubes`.
+
+Pipeline (``N`` grid cubes, ``S`` surface cubes, ``V`` dual vertices, ``Q`` quads)
+-----------------------------------------------------------------------------
+1. *Dense pass* (``N`` lanes): the sign configuration of every cube,
+   ``case = sum_c [s_c < 0] 2^c`` (8 gathers of the SDF), and
+   ``dr.compress`` of the cubes with ``0 < case < 255``. Nothing else touches
+   all cubes; one scatter writes a cube -> surface-cube map for the ``S`` cubes.
+2. *Ambiguity* (``S`` lanes): a flagged configuration (C16/C19, see
+   :mod:`mi_flexicubes.tables`) whose neighbour across its ambiguous face is
+   flagged too is replaced by its complement ``255 - case``.
+3. *Dual vertices* (``V`` lanes, numbered by an exclusive prefix sum of the
+   per-cube counts in cube order). Dual vertex ``v`` of cube ``q`` owns edges
+   ``E_v``; with activated weights :math:`\alpha` (corners), :math:`\beta`
+   (edges) and deformed corner positions :math:`x`,
+
+   .. math::
+       u_e = \frac{s_1 \alpha_1 x_0 - s_0 \alpha_0 x_1}{s_1 \alpha_1 - s_0 \alpha_0},
+       \qquad v = \frac{\sum_{e \in E_v} \beta_e u_e}{\sum_{e \in E_v} \beta_e}
+   (paper eq. 2-3), and the regulariser (eq. 8) with the unweighted crossings
+   :math:`z_e`, :math:`d_e = \lVert z_e - v \rVert`:
+   :math:`L_{dev}(v) = \frac{1}{|E_v|}\sum_e |d_e - \bar d|`.
+   Features are interpolated exactly like positions.
+4. *Quads* (``Q`` lanes): every interior sign-change edge is found once, from
+   the surface cube at its lower corner, and connects the dual vertices that
+   own it in its four cubes, ordered counter-clockwise about the edge axis and
+   reversed when the edge's lower end is outside, so normals point to s >= 0.
+5. *Triangles*: inference splits along the diagonal with the larger product of
+   the cubes' :math:`\gamma`; training adds the vertex
+   :math:`c = (\gamma_{02} (v_0 + v_2)/2 + \gamma_{13} (v_1 + v_3)/2) /
+   (\gamma_{02} + \gamma_{13})` and 4 triangles (paper eq. 4).
+
+Inside means ``s < 0`` everywhere: for the case bits, the sign-change test and
+the orientation, so exact zeros count as outside consistently.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from . import tables
+
+_TABLE_CACHE: dict = {}
+
+
+def _tables():
+    """The derived tables as Dr.Jit arrays of the current variant."""
+    key = mi.variant()
+    if key not in _TABLE_CACHE:
+        amb = np.zeros(256, np.uint32)
+        for c in np.nonzero(tables.AMBIGUOUS_FLAG)[0]:
+            axis = int(np.nonzero(tables.AMBIGUOUS_DIRECTION[c])[0][0])
+            side = int(tables.AMBIGUOUS_DIRECTION[c, axis] > 0)
+            amb[c] = 1 + 2 * axis + side
+        _TABLE_CACHE[key] = dict(
+            vert=mi.UInt32(tables.packed_edge_vertex()),
+            sc=mi.UInt32(tables.sign_change_mask()),
+            nv=mi.UInt32(tables.NUM_VERTICES.astype(np.uint32)),
+            amb=mi.UInt32(amb),
+        )
+    return _TABLE_CACHE[key]
+
+
+def _sel3(a, x, y, z):
+    """``(x, y, z)[a]`` for a per-lane axis index ``a``."""
+    return dr.select(a == 0, x, dr.select(a == 1, y, z))
+
+
+def _cube_coords(grid, cube):
+    rx, ry, _ = grid.res
+    ix = cube % rx
+    t = cube // rx
+    return ix, t % ry, t // ry
+
+
+def _activate_weight(x, weight_scale):
+    return dr.tanh(x) * weight_scale + 1.0
+
+
+def _activate_gamma(x, weight_scale):
+    return dr.rcp(1.0 + dr.exp(-x)) * weight_scale + (1.0 - weight_scale) * 0.5
+
+
+def _safe_norm(v):
+    return dr.sqrt(dr.squared_norm(v) + 1e-30)
+
+
+class _Corners:
+    """SDF, position, weight and features at the 8 corners of one cube per lane."""
+
+    def __init__(self, grid, inp, cube):
+        ix, iy, iz = _cube_coords(grid, cube)
+        rx, ry, _ = grid.res
+        v0 = cube + iy + (rx + ry + 1) * iz
+        sx, sy, sz = grid.vertex_strides
+        lo = [float(x) for x in grid.bbox_min]
+        cell = [float(x) for x in grid.cell]
+        base = [mi.Float(ix), mi.Float(iy), mi.Float(iz)]
+        self.vid, self.s, self.p, self.alpha, self.f = [], [], [], [], []
+        for c in range(8):
+            ox, oy, oz = (int(o) for o in tables.CORNER_OFFSETS[c])
+            vid = v0 + (ox * sx + oy * sy + oz * sz)
+            self.vid.append(vid)
+            self.s.append(dr.gather(mi.Float, inp["sdf"], vid))
+            coords = []
+            for a, o in enumerate((ox, oy, oz)):
+                x = lo[a] + (base[a] + o) * cell[a]
+                if inp["deform"] is not None:
+                    d = dr.gather(mi.Float, inp["deform"], vid * 3 + a)
+                    x = x + dr.tanh(d) * (0.5 * cell[a])
+                coords.append(x)
+            self.p.append(mi.Point3f(*coords))
+            if inp["alpha"] is not None:
+                self.alpha.append(_activate_weight(
+                    dr.gather(mi.Float, inp["alpha"], cube * 8 + c), inp["weight_scale"]))
+            else:
+                self.alpha.append(None)
+            nf = inp["n_features"]
+            self.f.append([dr.gather(mi.Float, inp["features"], vid * nf + ch) for ch in range(nf)])
+
+
+def _empty(n_features):
+    return dict(vertices=mi.Point3f(), faces=mi.Vector3u(), l_dev=mi.Float(),
+                features=[mi.Float() for _ in range(n_features)], n_dual=0)
+
+
+def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
+                    qef_reg_scale: float = 1e-3, stats: dict | None = None) -> dict:
+    """Extract the FlexiCubes mesh.
+
+    Args:
+        grid: a :class:`mi_flexicubes.grid.Grid`.
+        inp: flat ``mi.Float`` arrays (or None) ``sdf`` (N_v), ``alpha``
+            (8 N_c), ``beta`` (12 N_c), ``gamma`` (N_c), ``deform`` (3 N_v),
+            ``features`` (C N_v) with ``n_features`` = C, and ``weight_scale``.
+        training: 4 triangles per quad around the gamma-weighted midpoint.
+        grad_func: SDF gradient for QEF placement (see :mod:`mi_flexicubes.qef`).
+        stats: if a dict, receives the counts S, V, Q of the extraction.
+
+    Returns:
+        dict with ``vertices`` (Point3f), ``faces`` (Vector3u), ``l_dev``
+        (Float, one per dual vertex), ``features`` (list of C Floats, one
+        per output vertex) and ``n_dual`` (V).
+    """
+    T = _tables()
+    UInt32, Float = mi.UInt32, mi.Float
+    nf = inp["n_features"]
+    ws = inp["weight_scale"]
+    rx, ry, rz = grid.res
+    sx, sy, sz = grid.vertex_strides
+    n_cubes = grid.n_cubes
+
+    # 1. Dense pass: the configuration of every cube, then the surface cubes.
+    sdf_d = dr.detach(inp["sdf"])
+    cube = dr.arange(UInt32, n_cubes)
+    ix, iy, iz = _cube_coords(grid, cube)
+    v0 = cube + iy + (rx + ry + 1) * iz
+    case = UInt32(0)
+    for c in range(8):
+        ox, oy, oz = (int(o) for o in tables.CORNER_OFFSETS[c])
+        sc = dr.gather(Float, sdf_d, v0 + (ox * sx + oy * sy + oz * sz))
+        case |= dr.select(sc < 0, UInt32(1 << c), UInt32(0))
+    dr.eval(case)
+    surf = dr.compress((case != 0) & (case != 255))
+    n_surf = dr.width(surf)
+    if n_surf == 0:
+        return _empty(nf)
+
+    # 2. Ambiguous faces shared by two flagged cubes: invert both.
+    case_s = dr.gather(UInt32, case, surf)
+    sx_, sy_, sz_ = _cube_coords(grid, surf)
+    amb = dr.gather(UInt32, T["amb"], case_s)
+    flag = amb != 0
+    face = amb - 1
+    axis, side = face >> 1, face & 1
+    coord = _sel3(axis, sx_, sy_, sz_)
+    extent = _sel3(axis, UInt32(rx), UInt32(ry), UInt32(rz))
+    cstride = _sel3(axis, UInt32(1), UInt32(rx), UInt32(rx * ry))
+    in_range = dr.select(side == 1, coord + 1 < extent, coord >= 1)
+    active = flag & in_range
+    neighbour = dr.select(side == 1, surf + cstride, surf - cstride)
+    ncase = dr.gather(UInt32, case, neighbour, active)
+    invert = active & (dr.gather(UInt32, T["amb"], ncase, active) != 0)
+    case_r = dr.select(invert, 255 - case_s, case_s)
+    nv = dr.gather(UInt32, T["nv"], case_r)
+    vbase = dr.prefix_sum(nv)
+    dr.eval(case_s, case_r, nv, vbase)
+    del case
+    cube_to_surf = dr.empty(UInt32, n_cubes)
+    dr.scatter(cube_to_surf, dr.arange(UInt32, n_surf), surf)
+
+    # 3. Dual vertices: slot 4 s + k for dual vertex k of surface cube s.
+    slot = dr.arange(UInt32, 4 * n_surf)
+    dv = dr.compress((slot & 3) < dr.gather(UInt32, nv, slot >> 2))
+    n_dual = dr.width(dv)
+    s_of = dv >> 2
+    k_of = dv & 3
+    dcube = dr.gather(UInt32, surf, s_of)
+    dcase = dr.gather(UInt32, case_r, s_of)
+    vt = dr.gather(UInt32, T["vert"], dcase)
+    scm = dr.gather(UInt32, T["sc"], dcase)
+    cor = _Corners(grid, inp, dcube)
+    wsum = Float(0)
+    psum = mi.Vector3f(0)
+    fsum = [Float(0) for _ in range(nf)]
+    count = Float(0)
+    owned, zcross = [], []
+    for e in range(12):
+        c0, c1 = (int(c) for c in tables.EDGE_CORNERS[e])
+        act = (((scm >> e) & 1) == 1) & (((vt >> (2 * e)) & 3) == k_of)
+        s0, s1 = cor.s[c0], cor.s[c1]
+        w0 = s0 if cor.alpha[c0] is None else s0 * cor.alpha[c0]
+        w1 = s1 if cor.alpha[c1] is None else s1 * cor.alpha[c1]
+        den = dr.select(act, w1 - w0, 1.0)
+        u = (cor.p[c0] * w1 - cor.p[c1] * w0) / den
+        if inp["beta"] is not None:
+            b = _activate_weight(dr.gather(Float, inp["beta"], dcube * 12 + e, act), ws)
+        else:
+            b = Float(1)
+        b = dr.select(act, b, 0.0)
+        wsum += b
+        psum += b * dr.select(act, u, 0.0)
+        for ch in range(nf):
+            fu = (cor.f[c0][ch] * w1 - cor.f[c1][ch] * w0) / den
+            fsum[ch] += b * dr.select(act, fu, 0.0)
+        zden = dr.select(act, s1 - s0, 1.0)
+        z = (cor.p[c0] * s1 - cor.p[c1] * s0) / zden
+        count += dr.select(act, 1.0, 0.0)
+        owned.append(act)
+        zcross.append(z)
+    wsum = dr.select(wsum > 0, wsum, 1.0)
+    verts = psum / wsum
+    feats = [f / wsum for f in fsum]
+    if grad_func is not None:
+        from .qef import qef_vertices
+
+        verts = qef_vertices(verts, zcross, owned, grad_func, qef_reg_scale)
+    dist = [_safe_norm(z - verts) for z in zcross]
+    mean = sum(dr.select(a, d, 0.0) for a, d in zip(owned, dist)) / count
+    l_dev = sum(dr.select(a, dr.abs(d - mean), 0.0) for a, d in zip(owned, dist)) / count
+    dr.eval(verts, l_dev, *feats)
+
+    # 4. Quads: the interior sign-change edge at each surface cube's lower corner.
+    qslot = dr.arange(UInt32, 3 * n_surf)
+    qs = qslot // 3
+    qa = qslot - 3 * qs
+    qcase = dr.gather(UInt32, case_s, qs)
+    qscm = dr.gather(UInt32, T["sc"], qcase)
+    qx, qy, qz = (dr.gather(UInt32, c, qs) for c in (sx_, sy_, sz_))
+    cu = _sel3(qa, qy, qz, qx)
+    cv = _sel3(qa, qz, qx, qy)
+    has_quad = (((qscm >> (4 * qa)) & 1) == 1) & (cu >= 1) & (cv >= 1)
+    quad = dr.compress(has_quad)
+    n_quads = dr.width(quad)
+    if stats is not None:
+        stats.update(surface_cubes=n_surf, dual_vertices=n_dual, quads=n_quads)
+    if n_quads == 0:
+        out = _empty(nf)
+        out.update(n_dual=n_dual)
+        return out
+    s2 = quad // 3
+    a2 = quad - 3 * s2
+    cube2 = dr.gather(UInt32, surf, s2)
+    lower_inside = (dr.gather(UInt32, case_s, s2) & 1) == 1
+    flip = ~lower_inside
+    su = _sel3(a2, UInt32(rx), UInt32(rx * ry), UInt32(1))
+    sv = _sel3(a2, UInt32(rx * ry), UInt32(1), UInt32(rx))
+    # Counter-clockwise about +a: cubes at (du, dv) = (-1,-1), (0,-1), (0,0), (-1,0).
+    qcubes = [cube2 - su - sv, cube2 - sv, cube2, cube2 - su]
+    local = [3, 2, 0, 1]
+    qv, qg = [], []
+    for i in range(4):
+        sq = s2 if i == 2 else dr.gather(UInt32, cube_to_surf, qcubes[i])
+        cq = dr.gather(UInt32, case_r, sq)
+        shift = 2 * (4 * a2 + local[i])
+        qv.append(dr.gather(UInt32, vbase, sq) + ((dr.gather(UInt32, T["vert"], cq) >> shift) & 3))
+        if inp["gamma"] is not None and grad_func is None:
+            qg.append(_activate_gamma(dr.gather(Float, inp["gamma"], qcubes[i]), ws))
+    r0, r2 = qv[0], qv[2]
+    r1 = dr.select(flip, qv[3], qv[1])
+    r3 = dr.select(flip, qv[1], qv[3])
+    if grad_func is not None:
+        from .qef import vertex_normals
+
+        nrm = vertex_normals(verts, grad_func)
+        n = [dr.gather(mi.Vector3f, nrm, r) for r in (r0, r1, r2, r3)]
+        g_main, g_anti = dr.dot(n[0], n[2]), dr.dot(n[1], n[3])
+    elif qg:
+        g_main, g_anti = qg[0] * qg[2], qg[1] * qg[3]
+    else:
+        g_main = g_anti = Float(1)
+    # On a tie take the diagonal kaolin takes, so both give the same mesh.
+    tie_anti = flip ^ (a2 == 1)
+
+    if not training:
+        use_main = (dr.detach(g_main) > dr.detach(g_anti)) | (
+            (dr.detach(g_main) == dr.detach(g_anti)) & ~tie_anti)
+        dr.eval(r0, r1, r2, r3, use_main)
+        fid = dr.arange(UInt32, 2 * n_quads)
+        q = fid >> 1
+        second = (fid & 1) == 1
+        R = [dr.gather(UInt32, r, q) for r in (r0, r1, r2, r3)]
+        m = dr.gather(mi.Bool, use_main, q)
+        # main diagonal r0-r2: (r0 r1 r2), (r0 r2 r3); other: (r0 r1 r3), (r1 r2 r3)
+        f0 = dr.select(second, dr.select(m, R[0], R[1]), R[0])
+        f1 = dr.select(second, R[2], R[1])
+        f2 = dr.select(second, R[3], dr.select(m, R[2], R[3]))
+        faces = mi.Vector3u(f0, f1, f2)
+        return dict(vertices=verts, faces=faces, l_dev=l_dev, features=feats, n_dual=n_dual)
+
+    # Training: a gamma-weighted midpoint per quad and 4 triangles around it.
+    wsum_q = g_main + g_anti + 1e-8
+    p = [dr.gather(mi.Point3f, verts, r) for r in (r0, r1, r2, r3)]
+    center = ((p[0] + p[2]) * (0.5 * g_main) + (p[1] + p[3]) * (0.5 * g_anti)) / wsum_q
+    fc = []
+    for ch in range(nf):
+        fq = [dr.gather(Float, feats[ch], r) for r in (r0, r1, r2, r3)]
+        fc.append(((fq[0] + fq[2]) * (0.5 * g_main) + (fq[1] + fq[3]) * (0.5 * g_anti)) / wsum_q)
+    dr.eval(r0, r1, r2, r3, center, *fc)
+    n_out = n_dual + n_quads
+    idx = dr.arange(UInt32, n_out)
+    is_dual = idx < n_dual
+    qi = idx - n_dual
+    vertices = dr.gather(mi.Point3f, verts, idx, is_dual) + dr.gather(mi.Point3f, center, qi, ~is_dual)
+    features = [dr.gather(Float, feats[ch], idx, is_dual) + dr.gather(Float, fc[ch], qi, ~is_dual)
+                for ch in range(nf)]
+    fid = dr.arange(UInt32, 4 * n_quads)
+    q = fid >> 2
+    j = fid & 3
+    R = [dr.gather(UInt32, r, q) for r in (r0, r1, r2, r3)]
+    a_ = dr.select(j == 0, R[0], dr.select(j == 1, R[1], dr.select(j == 2, R[2], R[3])))
+    b_ = dr.select(j == 0, R[1], dr.select(j == 1, R[2], dr.select(j == 2, R[3], R[0])))
+    faces = mi.Vector3u(a_, b_, n_dual + q)
+    return dict(vertices=vertices, faces=faces, l_dev=l_dev, features=features, n_dual=n_dual)

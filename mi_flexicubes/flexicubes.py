@@ -1,0 +1,167 @@
+"""The user-facing extractor: :class:`FlexiCubes`.
+
+Memory layout of the inputs (see :mod:`mi_flexicubes.grid` for the numbering;
+all arrays are float32, x fastest):
+
+=========  ===============  ==============================================
+argument   items x channels  accepted shapes (besides a flat mi.Float)
+=========  ===============  ==============================================
+sdf        vertices x 1      ``(Nv,)``, ``(nz, ny, nx)``
+deform     vertices x 3      ``(Nv, 3)``, ``(nz, ny, nx, 3)``, mi.Vector3f
+features   vertices x C      ``(Nv, C)``, ``(nz, ny, nx, C)``, mi.Vector3f
+alpha      cubes x 8         ``(Nc, 8)``, ``(rz, ry, rx, 8)``; corner order of
+                             :data:`mi_flexicubes.tables.CORNER_OFFSETS`
+beta       cubes x 12        ``(Nc, 12)``, ``(rz, ry, rx, 12)``; edge order of
+                             :data:`mi_flexicubes.tables.EDGE_CORNERS`
+gamma      cubes x 1         ``(Nc,)``, ``(rz, ry, rx)``
+=========  ===============  ==============================================
+
+``Nv = nx ny nz`` with ``n = r + 1`` per axis, ``Nc = rx ry rz``. Weights are raw
+(pre-activation) values: alpha and beta pass through ``tanh(x) * weight_scale
++ 1``, gamma through ``sigmoid(x) * weight_scale + (1 - weight_scale) / 2``;
+an absent weight is 1. ``deform`` moves vertex ``i`` by ``tanh(deform_i) *
+cell / 2``. Gradients flow to every Dr.Jit input that has them enabled.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+
+from .extract import extract_surface
+from .grid import Grid
+from .inputs import as_flat, feature_channels
+from .mesh import FlexiCubesMesh
+from .variant import select_variant
+
+
+class FlexiCubes:
+    """FlexiCubes isosurface extraction on a regular grid.
+
+    Args:
+        resolution: cubes per axis, an int or ``(rx, ry, rz)``.
+        bbox: ``((xmin, ymin, zmin), (xmax, ymax, zmax))``, the box the grid spans.
+
+    Selects a Mitsuba variant (with the LLVM version check of
+    :func:`mi_flexicubes.select_variant`) if none is set yet.
+    """
+
+    def __init__(self, resolution, bbox=((-1, -1, -1), (1, 1, 1))):
+        self.grid = Grid.create(resolution, bbox)
+        if mi.variant() is None:
+            select_variant()
+        self._grid_vertices = None
+
+    @property
+    def resolution(self) -> tuple[int, int, int]:
+        return self.grid.res
+
+    @property
+    def n_vertices(self) -> int:
+        """Number of grid vertices, ``(rx+1)(ry+1)(rz+1)``."""
+        return self.grid.n_vertices
+
+    @property
+    def n_cubes(self) -> int:
+        """Number of cubes, ``rx ry rz``."""
+        return self.grid.n_cubes
+
+    @property
+    def grid_vertices(self) -> mi.Point3f:
+        """(Nv,) ``mi.Point3f``: undeformed grid vertex positions, x fastest."""
+        if self._grid_vertices is None:
+            g = self.grid
+            idx = dr.arange(mi.UInt32, g.n_vertices)
+            nx, ny = g.res[0] + 1, g.res[1] + 1
+            ix = idx % nx
+            t = idx // nx
+            coords = [mi.Float(ix), mi.Float(t % ny), mi.Float(t // ny)]
+            p = mi.Point3f(*[float(g.bbox_min[a]) + coords[a] * float(g.cell[a]) for a in range(3)])
+            dr.eval(p)
+            self._grid_vertices = p
+        return self._grid_vertices
+
+    def deformed_vertices(self, deform) -> mi.Point3f:
+        """Grid vertex positions moved by ``deform`` (raw, any accepted layout)."""
+        g = self.grid
+        d = as_flat("deform", deform, g.n_vertices, 3, g.vertex_shape)
+        idx = dr.arange(mi.UInt32, g.n_vertices) * 3
+        base = self.grid_vertices
+        return mi.Point3f(*[base[a] + dr.tanh(dr.gather(mi.Float, d, idx + a)) * (0.5 * float(g.cell[a]))
+                            for a in range(3)])
+
+    def extract(self, sdf, *, alpha=None, beta=None, gamma=None, deform=None, features=None,
+                training: bool = False, grad_func=None, weight_scale: float = 0.99,
+                qef_reg_scale: float = 1e-3) -> FlexiCubesMesh:
+        """Extract the surface ``sdf = 0`` (inside where ``sdf < 0``).
+
+        Args:
+            sdf: one value per grid vertex.
+            alpha: 8 raw weights per cube (corners), or None.
+            beta: 12 raw weights per cube (edges), or None.
+            gamma: 1 raw weight per cube (quad split), or None.
+            deform: 3 raw offsets per grid vertex, or None.
+            features: C values per grid vertex to interpolate, or None.
+            training: split each quad into 4 triangles around its
+                gamma-weighted midpoint (differentiable in gamma); otherwise 2
+                triangles along the diagonal with the larger gamma product.
+            grad_func: optional callable ``f(mi.Point3f) -> mi.Vector3f`` giving
+                the SDF gradient; vertices then come from a regularised QEF
+                and quads split where the gradients agree best (sharp features
+                of a fixed SDF; not differentiable, inference only).
+            weight_scale: in (0, 1), the range of the weight activations.
+            qef_reg_scale: > 0, pull of the QEF towards the centroid.
+
+        Returns:
+            :class:`FlexiCubesMesh`; empty arrays when the field has no surface.
+
+        Raises:
+            ValueError: naming the argument, for wrong shapes or widths, NaN or
+                Inf in ``sdf``, ``weight_scale`` outside (0, 1), a non-positive
+                ``qef_reg_scale``, ``training`` with ``grad_func``, or a
+                ``grad_func`` returning the wrong shape.
+        """
+        g = self.grid
+        nv, nc = g.n_vertices, g.n_cubes
+        vs, cs = g.vertex_shape, g.cube_shape
+        if not isinstance(weight_scale, (int, float)) or not 0.0 < float(weight_scale) < 1.0:
+            raise ValueError(f"weight_scale: expected a number in (0, 1), got {weight_scale!r}")
+        if not isinstance(qef_reg_scale, (int, float)) or not float(qef_reg_scale) > 0.0:
+            raise ValueError(f"qef_reg_scale: expected a number > 0, got {qef_reg_scale!r}")
+        if grad_func is not None and not callable(grad_func):
+            raise ValueError(f"grad_func: expected a callable or None, got {type(grad_func).__name__}")
+        if grad_func is not None and training:
+            raise ValueError("training: QEF placement (grad_func) is inference-only; pass training=False")
+        inp = dict(
+            sdf=as_flat("sdf", sdf, nv, 1, vs, check_finite=True),
+            alpha=None if alpha is None else as_flat("alpha", alpha, nc, 8, cs),
+            beta=None if beta is None else as_flat("beta", beta, nc, 12, cs),
+            gamma=None if gamma is None else as_flat("gamma", gamma, nc, 1, cs),
+            deform=None if deform is None else as_flat("deform", deform, nv, 3, vs),
+            features=None, n_features=0, weight_scale=float(weight_scale),
+        )
+        if features is not None:
+            nf = feature_channels("features", features, nv, vs)
+            inp["features"] = as_flat("features", features, nv, nf, vs)
+            inp["n_features"] = nf
+        out = extract_surface(g, inp, training=training, grad_func=grad_func,
+                              qef_reg_scale=float(qef_reg_scale))
+        feats = None
+        if features is not None:
+            feats = _interleave(out["features"], dr.width(out["vertices"]))
+        return FlexiCubesMesh(vertices=out["vertices"], faces=out["faces"], l_dev=out["l_dev"],
+                              features=feats, num_dual_vertices=out["n_dual"])
+
+
+def _interleave(channels, n) -> mi.TensorXf:
+    """Per-channel arrays of width n -> TensorXf of shape (n, C), differentiably."""
+    nf = len(channels)
+    if n == 0:
+        return mi.TensorXf(mi.Float(), shape=(0, nf))
+    idx = dr.arange(mi.UInt32, n * nf)
+    v = idx // nf
+    ch = idx - v * nf
+    flat = mi.Float(0)
+    for c, arr in enumerate(channels):
+        flat += dr.gather(mi.Float, arr, v, ch == c)
+    return mi.TensorXf(flat, shape=(n, nf))

@@ -1,0 +1,63 @@
+"""Shared helpers for the tests: order-invariant mesh comparison and mesh checks."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+def match_vertices(va, vb, tol):
+    """Index into vb of each vertex of va (matched by position), -1 if none within tol."""
+    d, j = cKDTree(vb).query(va, distance_upper_bound=tol)
+    j = np.where(np.isfinite(d), j, -1)
+    return j
+
+
+def canonical_faces(f):
+    """Rotate each triangle so its smallest index comes first (keeps winding)."""
+    f = np.asarray(f)
+    r = np.argmin(f, axis=1)
+    idx = (r[:, None] + np.arange(3)[None, :]) % 3
+    return np.take_along_axis(f, idx, axis=1)
+
+
+def compare_meshes(va, fa, vb, fb, tol=1e-5):
+    """Compare two meshes order-invariantly.
+
+    Returns a dict: unmatched vertices each way, and the faces (as position
+    triples with winding) found in only one of them.
+    """
+    ja = match_vertices(va, vb, tol)
+    jb = match_vertices(vb, va, tol)
+    fa_b = ja[np.asarray(fa)]
+    ok = np.all(fa_b >= 0, axis=1)
+    sa = {tuple(t) for t in canonical_faces(fa_b[ok])}
+    sb = {tuple(t) for t in canonical_faces(np.asarray(fb))}
+    return dict(
+        unmatched_a=int(np.sum(ja < 0)), unmatched_b=int(np.sum(jb < 0)),
+        faces_only_a=len(sa - sb) + int(np.sum(~ok)), faces_only_b=len(sb - sa),
+        n_faces_a=len(fa), n_faces_b=len(fb),
+    )
+
+
+def edge_face_counts(f):
+    """Undirected edges and how many faces use each; directed-edge duplicates."""
+    f = np.asarray(f, dtype=np.int64)
+    directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    und = np.sort(directed, axis=1)
+    _, counts = np.unique(und, axis=0, return_counts=True)
+    _, dcounts = np.unique(directed, axis=0, return_counts=True)
+    return counts, dcounts
+
+
+def is_closed_manifold(f):
+    """Every edge in exactly two faces, used once in each direction."""
+    counts, dcounts = edge_face_counts(f)
+    return bool(len(f) > 0 and np.all(counts == 2) and np.all(dcounts == 1))
+
+
+def signed_volume(v, f):
+    v = np.asarray(v, dtype=np.float64)
+    f = np.asarray(f)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
