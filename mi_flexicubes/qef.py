@@ -72,7 +72,7 @@ def qef_vertices(centroid: mi.Point3f, zcross, owned, grad_func, reg_scale: floa
         grad_func: callable mapping an mi.Point3f to SDF gradients (mi.Vector3f).
         reg_scale: the regulariser weight lambda > 0.
     """
-    F64, V64 = mi.Float64, mi.Vector3f64
+    F64, V64 = mi.Float64, mi.Array3f64
     c = dr.detach(centroid)
     dr.eval(c, *zcross, *owned)
     n_dual = dr.width(c)
@@ -126,3 +126,36 @@ def _gather_edge(zcross, vert, edge):
     for e, zc in enumerate(zcross):
         z = dr.select(edge == e, dr.gather(mi.Point3f, zc, vert), z)
     return z
+
+
+def split_scores(p, grad_func):
+    r"""Score the two ways of splitting quads ``p[0..3]`` (4 Point3f of width Q).
+
+    A split's score is the smaller, over its two triangles, of
+    :math:`\cos\angle(n_t, \nabla s(c_t))`: the triangle's normal against the
+    SDF gradient at its centroid. The diagonal with the higher score leaves no
+    triangle facing against the field where the other would (a fold-over at a
+    sharp edge, where the gradients at the two diagonals' ends say little).
+
+    Returns:
+        (score_main, score_other): Float arrays of width Q for the diagonal
+        p0-p2 (triangles p0 p1 p2, p0 p2 p3) and p1-p3 (p0 p1 p3, p1 p2 p3).
+    """
+    tris = [(0, 1, 2), (0, 2, 3), (0, 1, 3), (1, 2, 3)]
+    q = dr.width(p[0])
+    idx = dr.arange(mi.UInt32, 4 * q)
+    t, k = idx >> 2, idx & 3
+    normals, cents = [], []
+    for a, b, c in tris:
+        normals.append(mi.Vector3f(dr.cross(p[b] - p[a], p[c] - p[a])))
+        cents.append((p[a] + p[b] + p[c]) / 3.0)
+    dr.eval(*normals, *cents)
+    cent = mi.Point3f(0)
+    nrm = mi.Vector3f(0)
+    for j in range(4):
+        cent += dr.gather(mi.Point3f, cents[j], t, k == j)
+        nrm += dr.gather(mi.Vector3f, normals[j], t, k == j)
+    g = _normalize(_call_grad(grad_func, cent, "centroids of candidate triangles"))
+    cos = dr.dot(_normalize(nrm), g)
+    c = [dr.gather(mi.Float, cos, dr.arange(mi.UInt32, q) * 4 + j) for j in range(4)]
+    return dr.minimum(c[0], c[1]), dr.minimum(c[2], c[3])
