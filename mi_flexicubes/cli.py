@@ -1,0 +1,96 @@
+"""Command line: ``mi-flexicubes demo`` and ``mi-flexicubes extract``.
+
+``extract`` samples a built-in SDF on a grid, extracts the FlexiCubes mesh,
+writes it as PLY and prints its statistics; ``demo`` does the same for the
+torus, the sphere and (with QEF) the rotated cube, at 64^3 by default.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+
+def _stats(mesh, elapsed):
+    import numpy as np
+
+    tm = mesh.to_trimesh()
+    tm.merge_vertices()
+    return dict(vertices=int(mesh.num_vertices), faces=int(mesh.num_faces),
+                watertight=bool(tm.is_watertight), winding_consistent=bool(tm.is_winding_consistent),
+                volume=float(tm.volume) if len(tm.faces) else 0.0,
+                mean_l_dev=float(np.mean(mesh.l_dev.numpy())) if mesh.num_dual_vertices else 0.0,
+                seconds=round(elapsed, 4))
+
+
+def _extract(shape, res, qef, variant):
+    import mi_flexicubes as mf
+
+    mf.select_variant(variant)
+    from mi_flexicubes import sdf as sdfs
+
+    f, grad = sdfs.get(shape)
+    fc = mf.FlexiCubes(res)
+    values = f(fc.grid_vertices)
+    t = time.perf_counter()
+    mesh = fc.extract(values, grad_func=grad if qef else None)
+    mesh.numpy()
+    return mesh, time.perf_counter() - t
+
+
+def _write(mesh, path):
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "wb") as fh:
+        fh.write(mesh.to_trimesh().export(file_type="ply"))
+    os.replace(tmp, path)
+
+
+def cmd_extract(args):
+    mesh, el = _extract(args.shape, args.res, args.qef, args.variant)
+    _write(mesh, args.out)
+    st = _stats(mesh, el)
+    st["out"] = args.out
+    print(json.dumps(st, indent=2))
+    return 0
+
+
+def cmd_demo(args):
+    os.makedirs(args.out, exist_ok=True)
+    report = {}
+    for shape, qef in (("torus", False), ("sphere", False), ("cube", True)):
+        mesh, el = _extract(shape, args.res, qef, args.variant)
+        path = os.path.join(args.out, f"{shape}{'_qef' if qef else ''}.ply")
+        _write(mesh, path)
+        report[os.path.basename(path)] = _stats(mesh, el)
+        print(f"{path}: {report[os.path.basename(path)]}")
+    with open(os.path.join(args.out, "stats.json"), "w") as fh:
+        json.dump(report, fh, indent=2)
+    ok = all(r["watertight"] and r["winding_consistent"] and r["volume"] > 0 for r in report.values())
+    print("all meshes closed and outward-wound" if ok else "DEFECT: a mesh is not closed")
+    return 0 if ok else 1
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="mi-flexicubes", description=__doc__.splitlines()[0])
+    p.add_argument("--variant", default=None, help="Mitsuba variant (default: cuda_ad_rgb if available, else llvm_ad_rgb)")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    e = sub.add_parser("extract", help="extract a built-in SDF and write a PLY")
+    e.add_argument("--shape", default="sphere", choices=["sphere", "torus", "cube"])
+    e.add_argument("--res", type=int, default=64)
+    e.add_argument("--qef", action="store_true", help="QEF placement with the analytic gradient")
+    e.add_argument("--out", default="out/mesh.ply")
+    d = sub.add_parser("demo", help="extract the built-in shapes and print their statistics")
+    d.add_argument("--res", type=int, default=64)
+    d.add_argument("--out", default="out/demo")
+    args = p.parse_args(argv)
+    if getattr(args, "res", 1) < 1:
+        p.error(f"--res: expected an integer >= 1, got {args.res}")
+    return {"extract": cmd_extract, "demo": cmd_demo}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
