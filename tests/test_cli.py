@@ -1,0 +1,38 @@
+"""The main job: `mi-flexicubes demo` and `extract`, and the README's commands."""
+
+import json
+import os
+import re
+
+import trimesh
+
+from mi_flexicubes.cli import main
+
+ROOT = os.path.dirname(os.path.dirname(__file__))
+
+
+def test_demo_writes_closed_meshes(tmp_path, capsys):
+    assert main(["demo", "--res", "16", "--out", str(tmp_path)]) == 0
+    stats = json.loads((tmp_path / "stats.json").read_text())
+    assert set(stats) == {"torus.ply", "sphere.ply", "cube_qef.ply"}
+    for name, st in stats.items():
+        tm = trimesh.load(tmp_path / name, process=False)
+        assert len(tm.faces) == st["faces"] > 0
+        tm.merge_vertices()
+        assert tm.is_watertight and tm.volume > 0
+    assert "all meshes closed" in capsys.readouterr().out
+
+
+def test_extract_command(tmp_path, capsys):
+    out = tmp_path / "m.ply"
+    assert main(["extract", "--shape", "torus", "--res", "12", "--out", str(out)]) == 0
+    st = json.loads(capsys.readouterr().out)
+    assert st["watertight"] and out.exists() and not (tmp_path / "m.ply.tmp").exists()
+
+
+def test_readme_commands_and_ci_agree():
+    readme = open(os.path.join(ROOT, "README.md")).read()
+    cmds = re.findall(r"^bash scripts/setup\.sh.*$", readme, re.M)
+    assert len(cmds) == 2
+    ci = open(os.path.join(ROOT, ".ci", "run")).read()
+    assert cmds[1] in ci
