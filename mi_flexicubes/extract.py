@@ -90,10 +90,63 @@ def _safe_norm(v):
     return dr.sqrt(dr.squared_norm(v) + 1e-30)
 
 
+def _surface_index(surf, k):
+    """Dense index ``surf[s] k + j`` of entry j of surface cube s (width S k)."""
+    idx = dr.arange(mi.UInt32, dr.width(surf) * k)
+    s = idx // k
+    return dr.gather(mi.UInt32, surf, s) * k + (idx - s * k)
+
+
+def _parallel_zeros(n):
+    """A materialised zero array of width n, written by a parallel kernel
+    (Dr.Jit's host memset is single-threaded: about 4x slower here)."""
+    zero = dr.opaque(mi.Float, 0.0, 1)
+    out = dr.gather(mi.Float, zero, dr.zeros(mi.UInt32, n))
+    dr.eval(out)
+    return out
+
+
+class _SurfaceCompact(dr.CustomOp):
+    r"""Gather ``k`` values per surface cube from a dense per-cube array.
+
+    ``out[s k + j] = src[surf[s] k + j]``. Surface cubes are distinct, so the
+    adjoint is a plain scatter of ``grad_out`` into a zero array, which is
+    written here by a parallel kernel instead of Dr.Jit's single-threaded
+    memset: for alpha and beta at 256^3 that is 1.3 GB of gradient per step.
+    """
+
+    def eval(self, src, surf, k):
+        self.k, self.n, self.surf = k, dr.width(src), surf
+        return dr.gather(mi.Float, src, self._index())
+
+    def _index(self):
+        return _surface_index(self.surf, self.k)
+
+    def forward(self):
+        self.set_grad_out(dr.gather(mi.Float, self.grad_in("src"), self._index()))
+
+    def backward(self):
+        g = _parallel_zeros(self.n)
+        dr.scatter(g, self.grad_out(), self._index())
+        self.set_grad_in("src", g)
+
+    def name(self):
+        return "SurfaceCompact"
+
+
+def _compact(src, k, surf):
+    """Per-surface-cube copy of a dense per-cube array (None stays None)."""
+    if src is None:
+        return None
+    if not dr.grad_enabled(src):
+        return dr.gather(mi.Float, src, _surface_index(surf, k))
+    return dr.custom(_SurfaceCompact, src, surf, k)
+
+
 class _Corners:
     """SDF, position, weight and features at the 8 corners of one cube per lane."""
 
-    def __init__(self, grid, inp, cube):
+    def __init__(self, grid, inp, cube, surf_index, alpha_s):
         ix, iy, iz = _cube_coords(grid, cube)
         rx, ry, _ = grid.res
         v0 = cube + iy + (rx + ry + 1) * iz
@@ -115,13 +168,32 @@ class _Corners:
                     x = x + dr.tanh(d) * (0.5 * cell[a])
                 coords.append(x)
             self.p.append(mi.Point3f(*coords))
-            if inp["alpha"] is not None:
+            if alpha_s is not None:
                 self.alpha.append(_activate_weight(
-                    dr.gather(mi.Float, inp["alpha"], cube * 8 + c), inp["weight_scale"]))
+                    dr.gather(mi.Float, alpha_s, surf_index * 8 + c), inp["weight_scale"]))
             else:
                 self.alpha.append(None)
             nf = inp["n_features"]
             self.f.append([dr.gather(mi.Float, inp["features"], vid * nf + ch) for ch in range(nf)])
+
+
+class _Timer:
+    """Phase timings for benchmarks: syncs the device at each mark (only when asked)."""
+
+    def __init__(self, out):
+        import time
+
+        self.out, self.clock = out, time.perf_counter
+        self.last = self.clock() if out is not None else None
+
+    def mark(self, name, *arrays):
+        if self.out is None:
+            return
+        dr.eval(*arrays)
+        dr.sync_thread()
+        now = self.clock()
+        self.out[name] = self.out.get(name, 0.0) + now - self.last
+        self.last = now
 
 
 def _empty(n_features):
@@ -130,7 +202,8 @@ def _empty(n_features):
 
 
 def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
-                    qef_reg_scale: float = 1e-3, stats: dict | None = None) -> dict:
+                    qef_reg_scale: float = 1e-3, stats: dict | None = None,
+                    timings: dict | None = None) -> dict:
     """Extract the FlexiCubes mesh.
 
     Args:
@@ -141,6 +214,10 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
         training: 4 triangles per quad around the gamma-weighted midpoint.
         grad_func: SDF gradient for QEF placement (see :mod:`mi_flexicubes.qef`).
         stats: if a dict, receives the counts S, V, Q of the extraction.
+        timings: if a dict, receives seconds per phase (``dense``: the pass
+            over all cubes; ``surface``: ambiguity and the cube map;
+            ``vertices``; ``quads``: quads and triangles). Syncs the device
+            between phases, so only for measurements.
 
     Returns:
         dict with ``vertices`` (Point3f), ``faces`` (Vector3u), ``l_dev``
@@ -154,6 +231,7 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
     rx, ry, rz = grid.res
     sx, sy, sz = grid.vertex_strides
     n_cubes = grid.n_cubes
+    timer = _Timer(timings)
 
     # 1. Dense pass: the configuration of every cube, then the surface cubes.
     sdf_d = dr.detach(inp["sdf"])
@@ -168,6 +246,7 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
     dr.eval(case)
     surf = dr.compress((case != 0) & (case != 255))
     n_surf = dr.width(surf)
+    timer.mark("dense")
     if n_surf == 0:
         return _empty(nf)
 
@@ -193,6 +272,10 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
     del case
     cube_to_surf = dr.empty(UInt32, n_cubes)
     dr.scatter(cube_to_surf, dr.arange(UInt32, n_surf), surf)
+    # per-surface-cube copies of the weights (gradients written densely in one pass)
+    alpha_s, beta_s, gamma_s = (_compact(inp[name], k, surf)
+                                for name, k in (("alpha", 8), ("beta", 12), ("gamma", 1)))
+    timer.mark("surface", cube_to_surf)
 
     # 3. Dual vertices: slot 4 s + k for dual vertex k of surface cube s.
     slot = dr.arange(UInt32, 4 * n_surf)
@@ -204,7 +287,7 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
     dcase = dr.gather(UInt32, case_r, s_of)
     vt = dr.gather(UInt32, T["vert"], dcase)
     scm = dr.gather(UInt32, T["sc"], dcase)
-    cor = _Corners(grid, inp, dcube)
+    cor = _Corners(grid, inp, dcube, s_of, alpha_s)
     wsum = Float(0)
     psum = mi.Vector3f(0)
     fsum = [Float(0) for _ in range(nf)]
@@ -218,8 +301,8 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
         w1 = s1 if cor.alpha[c1] is None else s1 * cor.alpha[c1]
         den = dr.select(act, w1 - w0, 1.0)
         u = (cor.p[c0] * w1 - cor.p[c1] * w0) / den
-        if inp["beta"] is not None:
-            b = _activate_weight(dr.gather(Float, inp["beta"], dcube * 12 + e, act), ws)
+        if beta_s is not None:
+            b = _activate_weight(dr.gather(Float, beta_s, s_of * 12 + e, act), ws)
         else:
             b = Float(1)
         b = dr.select(act, b, 0.0)
@@ -244,6 +327,7 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
     mean = sum(dr.select(a, d, 0.0) for a, d in zip(owned, dist)) / count
     l_dev = sum(dr.select(a, dr.abs(d - mean), 0.0) for a, d in zip(owned, dist)) / count
     dr.eval(verts, l_dev, *feats)
+    timer.mark("vertices")
 
     # 4. Quads: the interior sign-change edge at each surface cube's lower corner.
     qslot = dr.arange(UInt32, 3 * n_surf)
@@ -279,8 +363,8 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
         cq = dr.gather(UInt32, case_r, sq)
         shift = 2 * (4 * a2 + local[i])
         qv.append(dr.gather(UInt32, vbase, sq) + ((dr.gather(UInt32, T["vert"], cq) >> shift) & 3))
-        if inp["gamma"] is not None and grad_func is None:
-            qg.append(_activate_gamma(dr.gather(Float, inp["gamma"], qcubes[i]), ws))
+        if gamma_s is not None and grad_func is None:
+            qg.append(_activate_gamma(dr.gather(Float, gamma_s, sq), ws))
     r0, r2 = qv[0], qv[2]
     r1 = dr.select(flip, qv[3], qv[1])
     r3 = dr.select(flip, qv[1], qv[3])
@@ -318,6 +402,7 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
         f1 = dr.select(second, R[2], R[1])
         f2 = dr.select(second, R[3], dr.select(m, R[2], R[3]))
         faces = mi.Vector3u(f0, f1, f2)
+        timer.mark("quads", faces)
         return dict(vertices=verts, faces=faces, l_dev=l_dev, features=feats, n_dual=n_dual)
 
     # Training: a gamma-weighted midpoint per quad and 4 triangles around it.
@@ -343,4 +428,5 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
     a_ = dr.select(j == 0, R[0], dr.select(j == 1, R[1], dr.select(j == 2, R[2], R[3])))
     b_ = dr.select(j == 0, R[1], dr.select(j == 1, R[2], dr.select(j == 2, R[3], R[0])))
     faces = mi.Vector3u(a_, b_, n_dual + q)
+    timer.mark("quads", faces, vertices)
     return dict(vertices=vertices, faces=faces, l_dev=l_dev, features=features, n_dual=n_dual)
