@@ -154,11 +154,10 @@ class _Corners:
         lo = [float(x) for x in grid.bbox_min]
         cell = [float(x) for x in grid.cell]
         base = [mi.Float(ix), mi.Float(iy), mi.Float(iz)]
-        self.vid, self.s, self.p, self.alpha, self.f = [], [], [], [], []
+        self.s, self.p, self.alpha, self.f = [], [], [], []
         for c in range(8):
             ox, oy, oz = (int(o) for o in tables.CORNER_OFFSETS[c])
             vid = v0 + (ox * sx + oy * sy + oz * sz)
-            self.vid.append(vid)
             self.s.append(dr.gather(mi.Float, inp["sdf"], vid))
             coords = []
             for a, o in enumerate((ox, oy, oz)):
