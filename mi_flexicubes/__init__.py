@@ -18,6 +18,13 @@ from .kaolin_layout import from_kaolin_layout, to_kaolin_layout  # noqa: E402
 from .mesh import FlexiCubesMesh  # noqa: E402
 from .variant import check_llvm, select_variant  # noqa: E402
 
+import mitsuba as _mi  # noqa: E402
+
+if _mi.variant() is not None:
+    from .shape import register as _register
+
+    _register()
+
 __all__ = ["FlexiCubes", "FlexiCubesMesh", "from_kaolin_layout", "to_kaolin_layout",
            "select_variant", "check_llvm"]
 __version__ = "0.1.0"

@@ -74,6 +74,34 @@ def cmd_demo(args):
     return 0 if ok else 1
 
 
+def cmd_fit(args):
+    import mi_flexicubes as mf
+
+    mf.select_variant(args.variant)
+    from dataclasses import fields
+
+    from .fit import FitConfig, RunError, fit
+
+    cfg = FitConfig(**{f.name: getattr(args, f.name) for f in fields(FitConfig)
+                       if f.name != "extra" and getattr(args, f.name, None) is not None})
+    for name in ("res", "iters", "views", "image_size", "batch", "spp", "checkpoint_every"):
+        if getattr(cfg, name) < 1:
+            raise SystemExit(f"mi-flexicubes fit: --{name.replace('_', '-')}: expected an integer >= 1, "
+                             f"got {getattr(cfg, name)}")
+    try:
+        report = fit(args.reference, args.out, cfg, resume=args.resume)
+    except RunError as e:
+        print(f"mi-flexicubes fit: {e}", file=sys.stderr)
+        return 2
+    summary = {k: report[k] for k in ("faces", "vertices", "mask_iou") if k in report}
+    if report.get("metrics"):
+        summary.update({k: report["metrics"][k] for k in ("cd", "f1", "ecd", "ef1", "sa_lt_10deg_pct",
+                                                           "non_manifold_edges", "non_manifold_vertices")})
+    print(json.dumps(summary, indent=2))
+    print(f"wrote {os.path.join(args.out, 'mesh.ply')} and {os.path.join(args.out, 'metrics.json')}")
+    return 0
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(prog="mi-flexicubes", description=__doc__.splitlines()[0])
     p.add_argument("--variant", default=None, help="Mitsuba variant (default: cuda_ad_rgb if available, else llvm_ad_rgb)")
@@ -86,10 +114,26 @@ def main(argv=None):
     d = sub.add_parser("demo", help="extract the built-in shapes and print their statistics")
     d.add_argument("--res", type=int, default=64)
     d.add_argument("--out", default="out/demo")
+    fp = sub.add_parser("fit", help="reconstruct a reference mesh or image folder by inverse rendering")
+    fp.add_argument("reference", help="a mesh file (.obj, .ply, ...) or a folder with masks and cameras.json")
+    fp.add_argument("--res", type=int, default=64)
+    fp.add_argument("--iters", type=int, default=1000)
+    fp.add_argument("--views", type=int, default=8)
+    fp.add_argument("--image-size", dest="image_size", type=int, default=128)
+    fp.add_argument("--batch", type=int, default=None, help="views rendered per iteration (default 4)")
+    fp.add_argument("--seed", type=int, default=0)
+    fp.add_argument("--spp", type=int, default=None)
+    fp.add_argument("--init", default=None, help="sphere (default), random, or an SDF/mesh file")
+    fp.add_argument("--w-sdf", dest="w_sdf", type=float, default=None,
+                    help="weight of the SDF loss against a closed reference mesh (paper: 2000; default off)")
+    fp.add_argument("--no-depth", dest="depth", action="store_false", default=None)
+    fp.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=None)
+    fp.add_argument("--out", required=True)
+    fp.add_argument("--resume", action="store_true", help="continue the run saved in --out")
     args = p.parse_args(argv)
     if getattr(args, "res", 1) < 1:
         p.error(f"--res: expected an integer >= 1, got {args.res}")
-    return {"extract": cmd_extract, "demo": cmd_demo}[args.cmd](args)
+    return {"extract": cmd_extract, "demo": cmd_demo, "fit": cmd_fit}[args.cmd](args)
 
 
 if __name__ == "__main__":

@@ -66,6 +66,17 @@ def _tables():
     return _TABLE_CACHE[key]
 
 
+def _gather_var(dtype, source, index, active=True):
+    """``dr.gather`` from an array whose width changes between extractions.
+
+    The adjoint of a gather is a scatter-add; with Dr.Jit's default mode on
+    the LLVM backend (``Expand``) the source's width becomes a literal of the
+    compiled kernel, so an optimisation whose surface changes size would
+    compile new kernels every step. ``Local`` (pre-reduced atomics) does not.
+    """
+    return dr.gather(dtype, source, index, active, mode=dr.ReduceMode.Local)
+
+
 def _sel3(a, x, y, z):
     """``(x, y, z)[a]`` for a per-lane axis index ``a``."""
     return dr.select(a == 0, x, dr.select(a == 1, y, z))
@@ -169,7 +180,7 @@ class _Corners:
             self.p.append(mi.Point3f(*coords))
             if alpha_s is not None:
                 self.alpha.append(_activate_weight(
-                    dr.gather(mi.Float, alpha_s, surf_index * 8 + c), inp["weight_scale"]))
+                    _gather_var(mi.Float, alpha_s, surf_index * 8 + c), inp["weight_scale"]))
             else:
                 self.alpha.append(None)
             nf = inp["n_features"]
@@ -301,7 +312,7 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
         den = dr.select(act, w1 - w0, 1.0)
         u = (cor.p[c0] * w1 - cor.p[c1] * w0) / den
         if beta_s is not None:
-            b = _activate_weight(dr.gather(Float, beta_s, s_of * 12 + e, act), ws)
+            b = _activate_weight(_gather_var(Float, beta_s, s_of * 12 + e, act), ws)
         else:
             b = Float(1)
         b = dr.select(act, b, 0.0)
@@ -363,7 +374,7 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
         shift = 2 * (4 * a2 + local[i])
         qv.append(dr.gather(UInt32, vbase, sq) + ((dr.gather(UInt32, T["vert"], cq) >> shift) & 3))
         if gamma_s is not None and grad_func is None:
-            qg.append(_activate_gamma(dr.gather(Float, gamma_s, sq), ws))
+            qg.append(_activate_gamma(_gather_var(Float, gamma_s, sq), ws))
     r0, r2 = qv[0], qv[2]
     r1 = dr.select(flip, qv[3], qv[1])
     r3 = dr.select(flip, qv[1], qv[3])
@@ -406,19 +417,22 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
 
     # Training: a gamma-weighted midpoint per quad and 4 triangles around it.
     wsum_q = g_main + g_anti + 1e-8
-    p = [dr.gather(mi.Point3f, verts, r) for r in (r0, r1, r2, r3)]
+    p = [_gather_var(mi.Point3f, verts, r) for r in (r0, r1, r2, r3)]
     center = ((p[0] + p[2]) * (0.5 * g_main) + (p[1] + p[3]) * (0.5 * g_anti)) / wsum_q
     fc = []
     for ch in range(nf):
-        fq = [dr.gather(Float, feats[ch], r) for r in (r0, r1, r2, r3)]
+        fq = [_gather_var(Float, feats[ch], r) for r in (r0, r1, r2, r3)]
         fc.append(((fq[0] + fq[2]) * (0.5 * g_main) + (fq[1] + fq[3]) * (0.5 * g_anti)) / wsum_q)
     dr.eval(r0, r1, r2, r3, center, *fc)
     n_out = n_dual + n_quads
+    # counts enter the kernels as opaque values: a literal would compile new
+    # kernels for every new mesh size during an optimisation
+    nd = dr.opaque(UInt32, n_dual)
     idx = dr.arange(UInt32, n_out)
-    is_dual = idx < n_dual
-    qi = idx - n_dual
-    vertices = dr.gather(mi.Point3f, verts, idx, is_dual) + dr.gather(mi.Point3f, center, qi, ~is_dual)
-    features = [dr.gather(Float, feats[ch], idx, is_dual) + dr.gather(Float, fc[ch], qi, ~is_dual)
+    is_dual = idx < nd
+    qi = idx - nd
+    vertices = _gather_var(mi.Point3f, verts, idx, is_dual) + _gather_var(mi.Point3f, center, qi, ~is_dual)
+    features = [_gather_var(Float, feats[ch], idx, is_dual) + _gather_var(Float, fc[ch], qi, ~is_dual)
                 for ch in range(nf)]
     fid = dr.arange(UInt32, 4 * n_quads)
     q = fid >> 2
@@ -426,6 +440,6 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
     R = [dr.gather(UInt32, r, q) for r in (r0, r1, r2, r3)]
     a_ = dr.select(j == 0, R[0], dr.select(j == 1, R[1], dr.select(j == 2, R[2], R[3])))
     b_ = dr.select(j == 0, R[1], dr.select(j == 1, R[2], dr.select(j == 2, R[3], R[0])))
-    faces = mi.Vector3u(a_, b_, n_dual + q)
+    faces = mi.Vector3u(a_, b_, nd + q)
     timer.mark("quads", faces, vertices)
     return dict(vertices=vertices, faces=faces, l_dev=l_dev, features=features, n_dual=n_dual)

@@ -163,5 +163,5 @@ def _interleave(channels, n) -> mi.TensorXf:
     ch = idx - v * nf
     flat = mi.Float(0)
     for c, arr in enumerate(channels):
-        flat += dr.gather(mi.Float, arr, v, ch == c)
+        flat += dr.gather(mi.Float, arr, v, ch == c, mode=dr.ReduceMode.Local)
     return mi.TensorXf(flat, shape=(n, nf))

@@ -130,4 +130,7 @@ def select_variant(variant: str | None = None) -> str:
         check_llvm()
     if mi.variant() != variant:
         mi.set_variant(variant)
+    from .shape import register
+
+    register()
     return variant

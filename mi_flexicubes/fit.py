@@ -1,0 +1,549 @@
+r"""Multi-view reconstruction: optimise a FlexiCubes shape against images.
+
+Given a reference (a mesh, or a folder of masks with camera poses), the
+FlexiCubes parameters (SDF, deformation, alpha, beta, gamma) of a
+``flexicubes`` shape are optimised with ``mi.ad.Adam`` so that its renders
+match the references:
+
+.. math::
+    L = \lambda_m \lVert M - \hat M \rVert_1 + \lambda_d \lVert D - \hat D \rVert_2^2
+      + \lambda_{dev} \overline{L_{dev}} + \lambda_{sign}(t) L_{sign}
+      + \lambda_w L_w \;[+\; \lambda_{sdf} L_{sdf}]
+
+* masks ``M`` from ``prb_projective`` (silhouette gradients), depth ``D``
+  through a differentiable ray-triangle intersection (:mod:`.render`), on
+  pixels covered in both;
+* ``L_dev``: the paper's regulariser (mean over dual vertices);
+* ``L_sign``: binary cross-entropy of each end of every grid edge whose ends
+  differ in sign against the other end's sign (the FlexiCubes sign
+  regulariser), weight decaying linearly from 0.2 to 0.01 over the first
+  quarter of the iterations;
+* ``L_w``: mean squared raw alpha, beta and gamma (keeps weights near 1);
+* ``L_sdf`` (optional, closed reference meshes only): squared difference of
+  the grid SDF, trilinearly interpolated, and the reference SDF at random
+  points (the paper's benchmark used weight 2000).
+
+Each iteration renders a random subset of the views. Every view's backward
+pass accumulates into the (detached) vertex buffer; one surrogate backward
+``sum(g . v)`` then carries that gradient through the extraction together
+with the regularisers. Checkpoints (parameters, Adam state, loss history) are
+written atomically every ``checkpoint_every`` iterations; ``resume`` continues
+from the last one and reproduces an uninterrupted run (the per-iteration
+randomness depends only on the seed and the iteration).
+
+Outputs in ``out``: ``mesh.ply`` and ``mesh.obj`` (inference split, in the
+reference's coordinates), ``metrics.json``, ``references/`` (EXR),
+``renders/`` (PNG: reference | reconstruction | difference per view),
+``evolution.png``, ``checkpoint.npz`` and ``run.json``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from . import render as R
+from .shape import PARAMS
+
+
+@dataclass
+class FitConfig:
+    """Options of :func:`fit` (the CLI's flags, same names)."""
+
+    res: int = 64
+    iters: int = 1000
+    views: int = 8
+    image_size: int = 128
+    batch: int = 4  #: views rendered per iteration
+    seed: int = 0
+    spp: int = 4
+    spp_grad: int = 1
+    lr_sdf: float = 0.01
+    lr_deform: float = 0.01
+    lr_weights: float = 0.01
+    w_mask: float = 1.0
+    w_depth: float = 10.0
+    w_dev: float = 0.5
+    w_sign_start: float = 0.2
+    w_sign_end: float = 0.01
+    w_weights: float = 1e-4
+    w_sdf: float = 0.0  #: SDF loss weight (0 = off; the paper's benchmark: 2000)
+    init: str = "sphere"
+    checkpoint_every: int = 100
+    snapshot_every: int = 50
+    depth: bool = True
+    rig: str = ""  #: camera rig JSON ('' = scenes/rig.json)
+    extra: dict = field(default_factory=dict)
+
+
+class RunError(ValueError):
+    """A reconstruction that cannot start (bad reference, output folder in use...)."""
+
+
+# -- references ---------------------------------------------------------------
+
+def _sha(path):
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:16]
+
+
+def load_reference_mesh(path: str):
+    """``(vertices, faces, scale, center)``: the mesh normalised to a longest
+    side of 1.8 centred at the origin (``x_norm = (x - center) * scale``)."""
+    import trimesh
+
+    if not os.path.isfile(path):
+        raise RunError(f"reference: no such file {path}")
+    try:
+        tm = trimesh.load(path, force="mesh", process=False)
+    except Exception as e:  # trimesh raises many types for bad files
+        raise RunError(f"reference: cannot read mesh {path}: {e}") from None
+    if not isinstance(tm, trimesh.Trimesh) or len(tm.faces) == 0:
+        raise RunError(f"reference: {path} holds no triangles")
+    tm.merge_vertices()
+    lo, hi = tm.vertices.min(0), tm.vertices.max(0)
+    center = (lo + hi) / 2
+    scale = 1.8 / float(np.max(hi - lo))
+    return (tm.vertices - center) * scale, np.asarray(tm.faces), scale, center
+
+
+def load_image_folder(path: str, size: int | None = None):
+    """Masks (and optional depth) with poses from ``path/cameras.json``::
+
+        {"fov": 40, "views": [{"mask": "m0.png", "depth": "d0.exr", "to_world": [[...4x4...]]}, ...]}
+
+    ``fov`` is the horizontal field of view in degrees; masks are single- or
+    multi-channel images (first channel used, > 0.5 inside after /255 for
+    8-bit files); depth, if given, is the distance along the pixel ray (0 off
+    the object). Returns ``(fov, [to_world], masks (N, H, W), depth or None)``.
+    """
+    cam = os.path.join(path, "cameras.json")
+    if not os.path.isfile(cam):
+        raise RunError(f"reference: image folder {path} has no cameras.json with the camera poses")
+    try:
+        with open(cam) as fh:
+            meta = json.load(fh)
+        views = meta["views"]
+        fov = float(meta["fov"])
+    except (ValueError, KeyError, TypeError) as e:
+        raise RunError(f"reference: {cam} is not valid (need 'fov' and 'views'): {e}") from None
+    if not views:
+        raise RunError(f"reference: {cam} lists no views")
+    poses, masks, depths = [], [], []
+    for i, v in enumerate(views):
+        if "to_world" not in v or "mask" not in v:
+            raise RunError(f"reference: view {i} of {cam} needs 'mask' and 'to_world'")
+        T = np.asarray(v["to_world"], np.float64)
+        if T.shape != (4, 4):
+            raise RunError(f"reference: view {i}: to_world must be 4x4, got shape {T.shape}")
+        img = R.read_exr(os.path.join(path, v["mask"]))
+        m = next(iter(img.values()))
+        if masks and m.shape != masks[0].shape:
+            raise RunError(f"reference: view {i} ({v['mask']}) is {m.shape[1]}x{m.shape[0]}, "
+                           f"view 0 is {masks[0].shape[1]}x{masks[0].shape[0]}: all images must match")
+        if m.shape[0] != m.shape[1]:
+            raise RunError(f"reference: view {i} ({v['mask']}) is not square ({m.shape[1]}x{m.shape[0]})")
+        poses.append(T)
+        masks.append(m.astype(np.float32))
+        if "depth" in v:
+            d = next(iter(R.read_exr(os.path.join(path, v["depth"])).values()))
+            if d.shape != m.shape:
+                raise RunError(f"reference: view {i}: depth {d.shape} and mask {m.shape} differ in size")
+            depths.append(d.astype(np.float32))
+    if depths and len(depths) != len(masks):
+        raise RunError("reference: give depth for every view or for none")
+    return fov, poses, np.stack(masks), (np.stack(depths) if depths else None)
+
+
+def render_references(vertices, faces, poses, size, fov, out_dir, spp=64):
+    """Masks and depth of a reference mesh from each pose, written as EXR."""
+    os.makedirs(out_dir, exist_ok=True)
+    d = R.mask_scene_dict({"type": "ply"}, poses, size, fov)
+    d["object"] = R.mesh_shape(vertices, faces)
+    d["object"].set_bsdf(mi.load_dict({"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}}))
+    scene = mi.load_dict(d)
+    masks, depths = [], []
+    for i in range(len(poses)):
+        m = R.render_mask(scene, i, spp=spp, seed=i).numpy()
+        dep, _ = R.render_depth(scene, i)
+        dep = dep.numpy().reshape(size, size)
+        R.write_exr(os.path.join(out_dir, f"view_{i:03d}.exr"), {"mask": m, "depth": dep}, size)
+        masks.append(m)
+        depths.append(dep)
+    return np.stack(masks).astype(np.float32), np.stack(depths).astype(np.float32)
+
+
+# -- losses -------------------------------------------------------------------
+
+def sign_regularizer(fc, sdf):
+    """Mean BCE over grid edges whose ends differ in sign (see module docstring)."""
+    g = fc.grid
+    nv = g.n_vertices
+    idx = dr.arange(mi.UInt32, nv)
+    nx, ny = g.res[0] + 1, g.res[1] + 1
+    ix = idx % nx
+    iy = (idx // nx) % ny
+    iz = idx // (nx * ny)
+    total, count = mi.Float(0), mi.Float(0)
+    a = sdf
+    for axis, (coord, stride) in enumerate(zip((ix, iy, iz), g.vertex_strides)):
+        valid = coord < g.res[axis]
+        b = dr.gather(mi.Float, sdf, idx + stride, valid)
+        change = valid & ((a < 0) != (b < 0))
+        za = dr.select(b > 0, 1.0, 0.0)
+        zb = dr.select(a > 0, 1.0, 0.0)
+        bce = _bce_logits(a, za) + _bce_logits(b, zb)
+        total += dr.sum(dr.select(change, bce, 0.0))
+        count += dr.sum(dr.select(change, 1.0, 0.0))
+    return total / dr.maximum(count, 1.0)
+
+
+def _bce_logits(x, z):
+    return dr.maximum(x, 0.0) - x * z + dr.log(1.0 + dr.exp(-dr.abs(x)))
+
+
+def trilinear(fc, sdf, p: mi.Point3f):
+    """The grid SDF trilinearly interpolated at points ``p`` (inside the box)."""
+    g = fc.grid
+    lo = mi.Point3f(*[float(x) for x in g.bbox_min])
+    cell = mi.Vector3f(*[float(x) for x in g.cell])
+    u = (p - lo) / cell
+    res = mi.Vector3f(*[float(r) - 1e-4 for r in g.res])
+    u = dr.clip(u, 0.0, res)
+    i = mi.Vector3u(dr.floor(u))
+    t = u - mi.Vector3f(i)
+    sx, sy, sz = g.vertex_strides
+    base = i.x * sx + i.y * sy + i.z * sz
+    out = mi.Float(0)
+    for c in range(8):
+        ox, oy, oz = c & 1, (c >> 1) & 1, (c >> 2) & 1
+        w = (dr.select(ox == 1, t.x, 1 - t.x) * dr.select(oy == 1, t.y, 1 - t.y)
+             * dr.select(oz == 1, t.z, 1 - t.z))
+        out += w * dr.gather(mi.Float, sdf, base + ox * sx + oy * sy + oz * sz)
+    return out
+
+
+# -- the run --------------------------------------------------------------------
+
+class Progress:
+    """A one-line progress bar on stderr."""
+
+    def __init__(self, total, start=0, stream=None):
+        self.total, self.start, self.t0 = total, start, time.perf_counter()
+        self.stream = stream or sys.stderr
+
+    def update(self, it, loss):
+        done = it + 1
+        frac = done / max(self.total, 1)
+        rate = (time.perf_counter() - self.t0) / max(done - self.start, 1)
+        bar = "#" * int(30 * frac)
+        self.stream.write(f"\r[{bar:<30}] {done}/{self.total} loss {loss:.5f} ({rate:.2f} s/it)")
+        if done == self.total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def _atomic_savez(path, **arrays):
+    tmp = path + ".tmp.npz"
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def _atomic_json(path, obj):
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(obj, fh, indent=2)
+    os.replace(tmp, path)
+
+
+class Reconstruction:
+    """One reconstruction run (see the module docstring). Use :func:`fit`."""
+
+    def __init__(self, reference: str, out: str, cfg: FitConfig, resume: bool = False):
+        self.cfg, self.out, self.reference = cfg, out, reference
+        self._check_out(resume)
+        rig = R.load_rig(cfg.rig or None)
+        self.ref_mesh = None
+        self.closed = False
+        if os.path.isdir(reference):
+            fov, poses, masks, depths = load_image_folder(reference)
+            self.fov, self.poses = fov, poses
+            self.size = masks.shape[1]
+            self.ref_mask, self.ref_depth = masks, depths
+            self.scale, self.center = 1.0, np.zeros(3)
+        else:
+            v, f, self.scale, self.center = load_reference_mesh(reference)
+            from .mesh_sdf import is_closed
+
+            self.ref_mesh = (v, f)
+            self.closed = is_closed(v, f)
+            self.fov, self.size = float(rig["fov"]), cfg.image_size
+            self.poses = R.fibonacci_views(cfg.views, float(rig["distance"]), rig.get("up", (0, 1, 0)))
+            self.ref_mask, self.ref_depth = render_references(
+                v, f, self.poses, self.size, self.fov, os.path.join(out, "references"))
+        if cfg.w_sdf > 0:
+            if self.ref_mesh is None:
+                raise RunError("w_sdf: the SDF loss needs a reference mesh, not images")
+            if not self.closed:
+                raise RunError("w_sdf: the SDF loss needs a closed (watertight) reference mesh; "
+                               f"{reference} is open: use the image losses only (w_sdf 0)")
+            self._sdf_points()
+        if not cfg.depth:
+            self.ref_depth = None
+        init = cfg.init
+        shape = {"type": "flexicubes", "resolution": cfg.res, "init": init, "training": True}
+        self.scene = mi.load_dict(R.mask_scene_dict(shape, self.poses, self.size, self.fov))
+        self.shape = self.scene.shapes()[0]
+        self.params = mi.traverse(self.scene)
+        self.keys = [f"object.{k}" for k in PARAMS]
+        self.opt = mi.ad.Adam(lr=cfg.lr_weights)
+        for k in self.keys:
+            self.opt[k] = self.params[k]
+        self.opt.set_learning_rate({"object.sdf": cfg.lr_sdf, "object.deform": cfg.lr_deform})
+        self.ref_mask_t = [mi.Float(m.ravel()) for m in self.ref_mask]
+        self.ref_depth_t = None if self.ref_depth is None else [mi.Float(d.ravel()) for d in self.ref_depth]
+        self.start, self.history, self.snapshots = 0, [], []
+        if resume and os.path.isfile(self._ckpt()):
+            self._load_checkpoint()
+        self._write_run_json()
+
+    # ---- output folder guard
+    def _run_id(self):
+        cfg = asdict(self.cfg)
+        cfg.pop("iters")
+        ref = os.path.abspath(self.reference)
+        ident = _sha(ref) if os.path.isfile(ref) else ref
+        return {"reference": ref, "reference_id": ident, "config": cfg}
+
+    def _check_out(self, resume):
+        run = os.path.join(self.out, "run.json")
+        if os.path.exists(self.out) and not os.path.isdir(self.out):
+            raise RunError(f"out: {self.out} exists and is not a folder")
+        if os.path.isfile(run):
+            with open(run) as fh:
+                old = json.load(fh)
+            if old.get("run") != self._run_id():
+                raise RunError(f"out: {self.out} holds another run (different reference or options); "
+                               "choose another folder (nothing was changed)")
+            if not resume:
+                raise RunError(f"out: {self.out} already holds this run; pass --resume to continue it "
+                               "or choose another folder (nothing was changed)")
+        elif os.path.isdir(self.out) and os.listdir(self.out):
+            raise RunError(f"out: {self.out} is not empty and holds no run of mi-flexicubes; "
+                           "choose an empty or new folder (nothing was changed)")
+        os.makedirs(self.out, exist_ok=True)
+
+    def _write_run_json(self):
+        _atomic_json(os.path.join(self.out, "run.json"), {"run": self._run_id()})
+
+    # ---- checkpoints
+    def _ckpt(self):
+        return os.path.join(self.out, "checkpoint.npz")
+
+    def save_checkpoint(self, it):
+        arrays = {"iteration": np.int64(it), "history": np.asarray(self.history, np.float64).reshape(-1, 7)}
+        for k in self.keys:
+            value, promoted, lr, (t, m, v, vmax) = self.opt.state[k]
+            name = k.split(".", 1)[1]
+            arrays[f"p_{name}"] = np.asarray(self.opt[k].numpy())
+            arrays[f"t_{name}"] = np.asarray(t.numpy())
+            arrays[f"m_{name}"] = np.asarray(m.numpy())
+            arrays[f"v_{name}"] = np.asarray(v.numpy())
+        if self.snapshots:
+            arrays["snapshots"] = np.stack([s for _, s in self.snapshots])
+            arrays["snapshot_iters"] = np.asarray([i for i, _ in self.snapshots])
+        _atomic_savez(self._ckpt(), **arrays)
+
+    def _load_checkpoint(self):
+        try:
+            ck = np.load(self._ckpt())
+        except Exception as e:  # a truncated or foreign file
+            raise RunError(f"resume: cannot read {self._ckpt()}: {e}") from None
+        for k in self.keys:
+            name = k.split(".", 1)[1]
+            p = mi.Float(ck[f"p_{name}"])
+            if dr.width(p) != dr.width(self.params[k]):
+                raise RunError(f"resume: checkpoint {name} has {dr.width(p)} values, this run needs "
+                               f"{dr.width(self.params[k])}")
+            self.opt[k] = p
+            value, promoted, lr, (t, m, v, vmax) = self.opt.state[k]
+            self.opt.state[k] = (value, promoted, lr, (type(t)(ck[f"t_{name}"]), mi.Float(ck[f"m_{name}"]),
+                                                       mi.Float(ck[f"v_{name}"]), vmax))
+        self.start = int(ck["iteration"]) + 1
+        self.history = [list(r) for r in ck["history"]]
+        if "snapshots" in ck:
+            self.snapshots = list(zip(ck["snapshot_iters"].tolist(), list(ck["snapshots"])))
+
+    # ---- one iteration
+    def step(self, it):
+        cfg = self.cfg
+        self.params.update(self.opt)  # re-extracts the mesh (training split)
+        result = self.shape.result
+        vb = dr.detach(self.shape.vertex_positions_buffer())
+        dr.enable_grad(vb)
+        self.params["object.vertex_positions"] = vb
+        self.params.update()
+        rng = np.random.default_rng([cfg.seed, it])
+        views = rng.choice(len(self.poses), size=min(cfg.batch, len(self.poses)), replace=False)
+        l_mask = l_depth = 0.0
+        for j, view in enumerate(views):
+            seed = int(rng.integers(0, 2**31 - 1))
+            m = R.render_mask(self.scene, int(view), self.params, spp=cfg.spp, spp_grad=cfg.spp_grad, seed=seed)
+            lm = dr.mean(dr.abs(m.array - self.ref_mask_t[view]))
+            loss_v = cfg.w_mask * lm / len(views)
+            if self.ref_depth_t is not None:
+                d, hit = R.render_depth(self.scene, int(view), vb)
+                ref = self.ref_depth_t[view]
+                both = hit & (ref > 0)
+                n = dr.maximum(dr.sum(dr.select(both, 1.0, 0.0)), 1.0)
+                ld = dr.sum(dr.select(both, dr.square(d - ref), 0.0)) / n
+                loss_v = loss_v + cfg.w_depth * ld / len(views)
+                l_depth += float(ld[0]) / len(views)
+            dr.backward(loss_v)
+            l_mask += float(lm[0]) / len(views)
+        g = dr.grad(vb)
+        nv = result.num_vertices
+        flat = dr.ravel(result.vertices)
+        surrogate = dr.sum(flat * dr.detach(dr.gather(mi.Float, g, dr.arange(mi.UInt32, 3 * nv))))
+        sdf = self.opt["object.sdf"]
+        # per-iteration scalars and sizes enter kernels as opaque values, or
+        # every iteration would compile new kernels
+        w_sign = dr.opaque(mi.Float, cfg.w_sign_start - (cfg.w_sign_start - cfg.w_sign_end)
+                           * min(1.0, 4.0 * it / max(cfg.iters, 1)))
+        l_dev = dr.sum(result.l_dev) / dr.opaque(mi.Float, max(dr.width(result.l_dev), 1))
+        l_sign = sign_regularizer(self.shape.fc, sdf)
+        l_w = sum(dr.mean(dr.square(self.opt[f"object.{k}"])) for k in ("alpha", "beta", "gamma"))
+        reg = cfg.w_dev * l_dev + w_sign * l_sign + cfg.w_weights * l_w
+        l_sdf = 0.0
+        if cfg.w_sdf > 0:
+            pick = rng.choice(len(self.sdf_pts), size=min(20000, len(self.sdf_pts)), replace=False)
+            p = mi.Point3f(*self.sdf_pts[pick].T.astype(np.float32))
+            ls = dr.mean(dr.square(trilinear(self.shape.fc, sdf, p) - mi.Float(self.sdf_vals[pick])))
+            reg = reg + cfg.w_sdf * ls
+            l_sdf = float(ls[0])
+        dr.backward(surrogate + reg)
+        self.opt.step()
+        total = l_mask * cfg.w_mask + l_depth * cfg.w_depth + float(reg[0])
+        self.history.append([it, total, l_mask, l_depth, float(l_dev[0]), float(l_sign[0]), l_sdf])
+        return total
+
+    def _sdf_points(self):
+        from .mesh_sdf import signed_distance
+
+        v, f = self.ref_mesh
+        rng = np.random.default_rng(self.cfg.seed)
+        import trimesh
+
+        tm = trimesh.Trimesh(vertices=v, faces=f, process=False)
+        near, _ = trimesh.sample.sample_surface(tm, 40000, seed=self.cfg.seed)
+        near = near + rng.normal(0, 0.02, near.shape)
+        box = rng.uniform(-1, 1, (20000, 3))
+        self.sdf_pts = np.clip(np.concatenate([near, box]), -0.999, 0.999)
+        self.sdf_vals = signed_distance(v, f, self.sdf_pts).astype(np.float32)
+
+    def snapshot(self, it):
+        """A small mask render of view 0 (for the evolution image)."""
+        m = R.render_mask(self.scene, 0, spp=4, seed=it).numpy()
+        self.snapshots.append((it, m.astype(np.float32)))
+
+    def run(self, stop_after: int | None = None, progress: bool = True):
+        cfg = self.cfg
+        bar = Progress(cfg.iters, self.start) if progress else None
+        for it in range(self.start, cfg.iters):
+            loss = self.step(it)
+            if bar:
+                bar.update(it, loss)
+            if cfg.snapshot_every and it % cfg.snapshot_every == 0:
+                self.snapshot(it)
+            if (it + 1) % cfg.checkpoint_every == 0 or it + 1 == cfg.iters:
+                self.save_checkpoint(it)
+            if stop_after is not None and it + 1 >= stop_after and it + 1 < cfg.iters:
+                raise KeyboardInterrupt(f"stopped after iteration {it + 1}")
+        return self.finish()
+
+    # ---- outputs
+    def final_mesh(self):
+        """The inference-mode mesh in the reference's coordinates: (V, 3), (F, 3)."""
+        res = self.shape.extract(training=False)
+        v, f = res.numpy()
+        self.shape.extract()  # back to the training split
+        return v / self.scale + self.center, f
+
+    def finish(self):
+        import trimesh
+
+        v, f = self.final_mesh()
+        tm = trimesh.Trimesh(vertices=v, faces=f, process=False)
+        for name in ("mesh.ply", "mesh.obj"):
+            path = os.path.join(self.out, name)
+            tmp = path + ".tmp" + os.path.splitext(name)[1]
+            tm.export(tmp)
+            os.replace(tmp, path)
+        self._write_renders()
+        report = {"iterations": self.cfg.iters, "history_columns": ["iteration", "loss", "mask", "depth",
+                                                                     "l_dev", "sign", "sdf"],
+                  "final_losses": self.history[-1] if self.history else None,
+                  "faces": int(len(f)), "vertices": int(len(v)), "config": asdict(self.cfg)}
+        if self.ref_mesh is not None:
+            from .metrics import mesh_metrics
+
+            rv, rf = self.ref_mesh
+            vn = (v - self.center) * self.scale
+            report["metrics"] = mesh_metrics(vn, f, rv, rf) if len(f) else None
+            report["reference_closed"] = self.closed
+        report["mask_iou"] = self._mask_iou()
+        _atomic_json(os.path.join(self.out, "metrics.json"), report)
+        hist = np.asarray(self.history)
+        np.savetxt(os.path.join(self.out, "losses.csv"), hist, delimiter=",",
+                   header=",".join(report["history_columns"]), comments="")
+        return report
+
+    def _mask_iou(self):
+        ious = []
+        for i in range(len(self.poses)):
+            m = R.render_mask(self.scene, i, spp=16, seed=1000 + i).numpy() > 0.5
+            r = self.ref_mask[i] > 0.5
+            ious.append(float((m & r).sum() / max((m | r).sum(), 1)))
+        return float(np.mean(ious))
+
+    def _write_renders(self):
+        d = os.path.join(self.out, "renders")
+        os.makedirs(d, exist_ok=True)
+        self.shape.extract(training=False)
+        self.params.update()
+        for i in range(len(self.poses)):
+            m = R.render_mask(self.scene, i, spp=16, seed=2000 + i).numpy()
+            r = self.ref_mask[i]
+            row = np.concatenate([r, m, np.abs(r - m)], axis=1)
+            _write_png(os.path.join(d, f"view_{i:03d}.png"), row)
+        if self.snapshots:
+            strip = np.concatenate([s for _, s in self.snapshots[-12:]], axis=1)
+            _write_png(os.path.join(self.out, "evolution.png"), strip)
+        self.shape.extract()
+        self.params.update()
+
+
+def _write_png(path, gray):
+    arr = (np.clip(gray, 0, 1) * 255).astype(np.uint8)
+    bmp = mi.Bitmap(arr, mi.Bitmap.PixelFormat.Y)
+    tmp = path + ".tmp.png"
+    bmp.write(tmp)
+    os.replace(tmp, path)
+
+
+def fit(reference: str, out: str, cfg: FitConfig | None = None, resume: bool = False,
+        stop_after: int | None = None, progress: bool = True) -> dict:
+    """Run (or resume) a reconstruction; returns the metrics report."""
+    rec = Reconstruction(reference, out, cfg or FitConfig(), resume=resume)
+    return rec.run(stop_after=stop_after, progress=progress)

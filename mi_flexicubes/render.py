@@ -1,0 +1,164 @@
+r"""Rendering masks and depth for reconstruction, with Mitsuba.
+
+Masks: ``prb_projective`` with ``max_depth = 1`` (camera rays only, no
+indirect or interior sampling: ``sppi = sppc = 0``), a black object and a
+constant environment of radiance 1, so a pixel is ``1 - coverage``: an exact
+binary mask whose gradients come from projective (silhouette) sampling.
+
+Depth: pixel-centre rays are intersected with the scene (no gradient), then the
+hit triangle's intersection distance is recomputed with the Moeller-Trumbore
+formula from the differentiable vertex buffer:
+
+.. math::
+    t = \frac{(s \times e_1) \cdot e_2}{(d \times e_2) \cdot e_1},\quad
+    s = o - v_0,\ e_1 = v_1 - v_0,\ e_2 = v_2 - v_0,
+
+whose derivative is exact inside the silhouette; the silhouette itself is the
+mask's business. The camera rig is defined in ``scenes/rig.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+RIG_PATH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes", "rig.json")
+
+
+def load_rig(path: str | None = None) -> dict:
+    """The camera rig description (``scenes/rig.json`` by default)."""
+    path = path or RIG_PATH
+    if not os.path.isfile(path):
+        raise ValueError(f"rig: camera rig file {path} not found")
+    with open(path) as fh:
+        return json.load(fh)
+
+
+def look_at(origin, target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0)) -> np.ndarray:
+    """(4, 4) camera-to-world matrix (Mitsuba's convention: +z forward)."""
+    o, t = np.asarray(origin, np.float64), np.asarray(target, np.float64)
+    up = np.asarray(up, np.float64)
+    d = (t - o) / np.linalg.norm(t - o)
+    if abs(np.dot(d, up)) > 0.999:
+        up = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
+    return np.array(mi.ScalarTransform4f().look_at(origin=o.tolist(), target=t.tolist(),
+                                                    up=up.tolist()).matrix, np.float64)
+
+
+def fibonacci_views(n: int, distance: float, up=(0.0, 1.0, 0.0)) -> list[np.ndarray]:
+    """``n`` camera-to-world matrices spread evenly on a sphere."""
+    out = []
+    golden = np.pi * (3.0 - np.sqrt(5.0))
+    for i in range(n):
+        y = 1.0 - 2.0 * (i + 0.5) / n
+        r = np.sqrt(max(0.0, 1.0 - y * y))
+        phi = golden * i
+        out.append(look_at(distance * np.array([r * np.cos(phi), y, r * np.sin(phi)]), up=up))
+    return out
+
+
+def sensor_dict(to_world, size: int, fov: float) -> dict:
+    return {"type": "perspective", "fov": float(fov), "to_world": mi.ScalarTransform4f(np.asarray(to_world).tolist()),
+            "film": {"type": "hdrfilm", "width": int(size), "height": int(size), "pixel_format": "luminance",
+                     "rfilter": {"type": "box"}, "sample_border": True}}
+
+
+def mask_scene_dict(shape: dict, views, size: int, fov: float, sppp: int = 1) -> dict:
+    """A scene rendering ``1 - mask`` of ``shape`` from each view (one sensor each)."""
+    d = {"type": "scene",
+         "integrator": {"type": "prb_projective", "max_depth": 1, "sppi": 0, "sppc": 0, "sppp": int(sppp)},
+         "env": {"type": "constant", "radiance": {"type": "rgb", "value": 1.0}},
+         "object": dict(shape, bsdf={"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}})}
+    for i, T in enumerate(views):
+        d[f"view_{i:03d}"] = sensor_dict(T, size, fov)
+    return d
+
+
+def mesh_shape(vertices, faces) -> mi.Mesh:
+    """A ``mi.Mesh`` from numpy arrays."""
+    mesh = mi.Mesh("reference", len(vertices), len(faces))
+    p = mi.traverse(mesh)
+    p["vertex_positions"] = mi.Float(np.asarray(vertices, np.float32).ravel())
+    p["faces"] = mi.UInt32(np.asarray(faces, np.uint32).ravel())
+    p.update()
+    return mesh
+
+
+def render_mask(scene, sensor: int, params=None, spp: int = 4, spp_grad: int = 1, seed: int = 0) -> mi.TensorXf:
+    """(H, W) coverage in [0, 1], differentiable through ``params``."""
+    img = mi.render(scene, params, sensor=sensor, spp=spp, spp_grad=spp_grad, seed=seed)
+    return 1.0 - img[..., 0]
+
+
+def pixel_rays(sensor) -> mi.Ray3f:
+    """One ray through each pixel centre, row-major from the top-left."""
+    w, h = (int(x) for x in sensor.film().crop_size())
+    idx = dr.arange(mi.UInt32, w * h)
+    y = idx // w
+    x = idx - y * w
+    pos = mi.Point2f((mi.Float(x) + 0.5) / w, (mi.Float(y) + 0.5) / h)
+    ray, _ = sensor.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5))
+    return mi.Ray3f(ray)
+
+
+def render_depth(scene, sensor: int, vertex_buffer=None):
+    """Depth (distance along the pixel-centre ray) and hit mask, each (H*W,).
+
+    With ``vertex_buffer`` (the shape's flat, grad-enabled vertex positions)
+    the depth of hit pixels is differentiable with respect to it.
+    """
+    s = scene.sensors()[sensor]
+    ray = pixel_rays(s)
+    si = scene.ray_intersect(ray)
+    hit = si.is_valid()
+    if vertex_buffer is None:
+        return dr.select(hit, si.t, 0.0), hit
+    shape = scene.shapes()[0]
+    fi = si.prim_index
+    faces = shape.faces_buffer()
+    v = [dr.gather(mi.Point3f, _as_points(vertex_buffer), dr.gather(mi.UInt32, faces, fi * 3 + k, hit), hit)
+         for k in range(3)]
+    e1, e2 = v[1] - v[0], v[2] - v[0]
+    pvec = dr.cross(ray.d, e2)
+    det = dr.dot(e1, pvec)
+    tvec = ray.o - v[0]
+    qvec = dr.cross(tvec, e1)
+    det = dr.select(hit & (dr.abs(det) > 1e-12), det, 1.0)
+    t = dr.dot(e2, qvec) / det
+    return dr.select(hit, t, 0.0), hit
+
+
+def _as_points(flat):
+    return dr.unravel(mi.Point3f, flat)
+
+
+def write_exr(path: str, channels: dict, size: int) -> None:
+    """Write named single-channel (H*W,) or (H, W) arrays as one EXR, atomically."""
+    names = list(channels)
+    arr = np.stack([np.asarray(channels[k], np.float32).reshape(size, size) for k in names], axis=-1)
+    bmp = mi.Bitmap(arr, mi.Bitmap.PixelFormat.MultiChannel, names)
+    tmp = path + ".tmp.exr"
+    bmp.write(tmp)
+    os.replace(tmp, path)
+
+
+def read_exr(path: str) -> dict:
+    """Channels of an EXR (or PNG, as 'Y'/'R'...) as float32 (H, W) arrays."""
+    try:
+        bmp = mi.Bitmap(path)
+    except Exception as e:  # Mitsuba raises RuntimeError for unreadable files
+        raise ValueError(f"image: cannot read {path}: {e}") from None
+    arr = np.asarray(bmp, dtype=np.float32)
+    if arr.ndim == 2:
+        arr = arr[..., None]
+    names = [f.name for f in bmp.struct_()]
+    if len(names) != arr.shape[-1]:
+        names = [f"c{i}" for i in range(arr.shape[-1])]
+    out = {n: arr[..., i] for i, n in enumerate(names)}
+    if path.lower().endswith((".png", ".jpg", ".jpeg")) and arr.max() > 1.0:
+        out = {k: v / 255.0 for k, v in out.items()}
+    return out
