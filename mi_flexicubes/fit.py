@@ -412,10 +412,10 @@ class Reconstruction:
                 l_depth += float(ld[0]) / len(views)
             dr.backward(loss_v)
             l_mask += float(lm[0]) / len(views)
-        g = dr.grad(vb)
-        nv = result.num_vertices
-        flat = dr.ravel(result.vertices)
-        surrogate = dr.sum(flat * dr.detach(dr.gather(mi.Float, g, dr.arange(mi.UInt32, 3 * nv))))
+        g = dr.detach(dr.grad(vb))
+        i = dr.arange(mi.UInt32, result.num_vertices) * 3
+        g_v = mi.Vector3f(*[dr.gather(mi.Float, g, i + a) for a in range(3)])
+        surrogate = dr.sum(dr.dot(mi.Vector3f(result.vertices), g_v))
         sdf = self.opt["object.sdf"]
         # per-iteration scalars and sizes enter kernels as opaque values, or
         # every iteration would compile new kernels

@@ -120,8 +120,7 @@ def render_depth(scene, sensor: int, vertex_buffer=None):
     shape = scene.shapes()[0]
     fi = si.prim_index
     faces = shape.faces_buffer()
-    v = [dr.gather(mi.Point3f, _as_points(vertex_buffer), dr.gather(mi.UInt32, faces, fi * 3 + k, hit), hit)
-         for k in range(3)]
+    v = [_vertex(vertex_buffer, dr.gather(mi.UInt32, faces, fi * 3 + k, hit), hit) for k in range(3)]
     e1, e2 = v[1] - v[0], v[2] - v[0]
     pvec = dr.cross(ray.d, e2)
     det = dr.dot(e1, pvec)
@@ -132,8 +131,14 @@ def render_depth(scene, sensor: int, vertex_buffer=None):
     return dr.select(hit, t, 0.0), hit
 
 
-def _as_points(flat):
-    return dr.unravel(mi.Point3f, flat)
+def _vertex(flat, index, active):
+    """Vertex ``index`` of a flat (x0, y0, z0, x1, ...) buffer, differentiably.
+
+    One gather per coordinate in ``Local`` mode: gathers of whole 3-vectors
+    from an unravelled buffer lost two thirds of the gradient here (their
+    scatter-adds into one target under Dr.Jit's default LLVM mode)."""
+    return mi.Point3f(*[dr.gather(mi.Float, flat, index * 3 + a, active, mode=dr.ReduceMode.Local)
+                        for a in range(3)])
 
 
 def write_exr(path: str, channels: dict, size: int) -> None:

@@ -66,7 +66,9 @@ class MeshAdapter:
         if n > self.capacity:
             self.capacity = max(int(n * self.GROWTH), 64)
         i = dr.arange(mi.UInt32, self.capacity)
-        padded = dr.gather(mi.Point3f, vertices, dr.select(i < dr.opaque(mi.UInt32, n), i, 0))
+        # Local mode: the default adjoint would make n a kernel literal (see extract._gather_var)
+        padded = dr.gather(mi.Point3f, vertices, dr.select(i < dr.opaque(mi.UInt32, n), i, 0),
+                           mode=dr.ReduceMode.Local)
         params = mi.traverse(self.mesh)
         params["vertex_positions"] = dr.ravel(padded)
         params["faces"] = dr.ravel(faces)
@@ -75,7 +77,7 @@ class MeshAdapter:
 
 
 def _point(props, name, default):
-    if props.has_property(name):
+    if name in props:
         v = props.get(name)
         return tuple(float(x) for x in (v if not hasattr(v, "x") else (v.x, v.y, v.z)))
     return default

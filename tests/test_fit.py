@@ -1,0 +1,155 @@
+"""Multi-view reconstruction: short runs, resume, bad input."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+import mi_flexicubes as mf
+from mi_flexicubes.fit import FitConfig, Reconstruction, RunError, fit
+from mi_flexicubes.metrics import mesh_metrics
+
+SPOT = os.path.join(os.path.dirname(__file__), "data", "meshes", "spot.obj")
+
+
+def small(**kw):
+    base = dict(res=16, iters=30, views=4, image_size=48, batch=2, spp=2, checkpoint_every=10,
+                snapshot_every=10, lr_sdf=0.02)
+    base.update(kw)
+    return FitConfig(**base)
+
+
+def test_short_reconstruction_improves(tmp_path):
+    rec = Reconstruction(SPOT, str(tmp_path / "run"), small())
+    v0, f0 = rec.final_mesh()
+    ref_v, ref_f = rec.ref_mesh
+    cd0 = mesh_metrics((v0 - rec.center) * rec.scale, f0, ref_v, ref_f, n_points=20000)["cd"]
+    report = rec.run(progress=False)
+    hist = np.asarray(rec.history)
+    assert hist[-5:, 2].mean() < 0.7 * hist[:5, 2].mean()  # mask loss falls
+    v1, f1 = rec.final_mesh()
+    cd1 = mesh_metrics((v1 - rec.center) * rec.scale, f1, ref_v, ref_f, n_points=20000)["cd"]
+    assert cd1 < 0.8 * cd0
+    out = tmp_path / "run"
+    for name in ("mesh.ply", "mesh.obj", "metrics.json", "checkpoint.npz", "run.json", "evolution.png",
+                 "renders/view_000.png", "references/view_000.exr", "losses.csv"):
+        assert (out / name).exists(), name
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["metrics"]["non_manifold_edges"] == 0 and m["mask_iou"] > 0.5
+    assert report["faces"] > 0
+    # the mesh is written in the reference's own coordinates
+    import trimesh
+
+    ref = trimesh.load(SPOT, force="mesh", process=False)
+    mesh = trimesh.load(out / "mesh.ply", process=False)
+    assert np.all(np.abs(mesh.bounds - ref.bounds) < 0.25 * (ref.bounds[1] - ref.bounds[0]).max())
+
+
+def _params(out):
+    ck = np.load(os.path.join(out, "checkpoint.npz"))
+    return {k: ck[k] for k in ck if k.startswith("p_")}, int(ck["iteration"])
+
+
+def test_resume_reproduces_an_uninterrupted_run(tmp_path):
+    cfg = small(iters=12, checkpoint_every=4, snapshot_every=0, depth=False)
+    fit(SPOT, str(tmp_path / "a"), cfg, progress=False)
+    with pytest.raises(KeyboardInterrupt):
+        fit(SPOT, str(tmp_path / "b"), cfg, stop_after=8, progress=False)
+    p_mid, it_mid = _params(tmp_path / "b")
+    assert it_mid == 7
+    fit(SPOT, str(tmp_path / "b"), cfg, resume=True, progress=False)
+    pa, ita = _params(tmp_path / "a")
+    pb, itb = _params(tmp_path / "b")
+    assert ita == itb == 11
+    for k in pa:
+        # atomics make the last bits of a gradient depend on thread timing
+        np.testing.assert_allclose(pa[k], pb[k], atol=2e-4, err_msg=k)
+    assert not np.allclose(p_mid["p_sdf"], pb["p_sdf"])  # it did continue
+
+
+def test_reconstruction_from_images(tmp_path):
+    first = tmp_path / "first"
+    rec = Reconstruction(SPOT, str(first), small(iters=1))
+    folder = tmp_path / "images"
+    folder.mkdir()
+    views = []
+    for i, T in enumerate(rec.poses):
+        os.replace(first / "references" / f"view_{i:03d}.exr", folder / f"v{i}.exr")
+        views.append({"mask": f"v{i}.exr", "to_world": np.asarray(T).tolist()})
+    (folder / "cameras.json").write_text(json.dumps({"fov": rec.fov, "views": views}))
+    report = fit(str(folder), str(tmp_path / "out"), small(iters=20), progress=False)
+    assert "metrics" not in report and report["mask_iou"] > 0.5
+
+
+def test_bad_references(tmp_path):
+    with pytest.raises(RunError, match="no such file"):
+        Reconstruction(str(tmp_path / "missing.obj"), str(tmp_path / "o1"), small())
+    junk = tmp_path / "junk.obj"
+    junk.write_text("this is not a mesh\n")
+    with pytest.raises(RunError, match="reference"):
+        Reconstruction(str(junk), str(tmp_path / "o2"), small())
+    empty_folder = tmp_path / "imgs"
+    empty_folder.mkdir()
+    with pytest.raises(RunError, match="cameras.json"):
+        Reconstruction(str(empty_folder), str(tmp_path / "o3"), small())
+    # mismatched image sizes
+    from mi_flexicubes import render as R
+
+    R.write_exr(str(empty_folder / "a.exr"), {"Y": np.zeros((32, 32))}, 32)
+    R.write_exr(str(empty_folder / "b.exr"), {"Y": np.zeros((16, 16))}, 16)
+    eye = np.eye(4).tolist()
+    (empty_folder / "cameras.json").write_text(json.dumps(
+        {"fov": 40, "views": [{"mask": "a.exr", "to_world": eye}, {"mask": "b.exr", "to_world": eye}]}))
+    with pytest.raises(RunError, match="must match"):
+        Reconstruction(str(empty_folder), str(tmp_path / "o4"), small())
+    (empty_folder / "cameras.json").write_text(json.dumps({"fov": 40, "views": [{"mask": "a.exr"}]}))
+    with pytest.raises(RunError, match="to_world"):
+        Reconstruction(str(empty_folder), str(tmp_path / "o5"), small())
+
+
+def test_output_folder_guard(tmp_path):
+    out = tmp_path / "run"
+    fit(SPOT, str(out), small(iters=2, snapshot_every=0), progress=False)
+    before = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+    with pytest.raises(RunError, match="already holds this run"):
+        Reconstruction(SPOT, str(out), small(iters=2, snapshot_every=0))
+    with pytest.raises(RunError, match="another run"):
+        Reconstruction(SPOT, str(out), small(iters=2, snapshot_every=0, seed=5))
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine")
+    with pytest.raises(RunError, match="not empty"):
+        Reconstruction(SPOT, str(other), small())
+    after = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+    assert before == after and (other / "notes.txt").read_text() == "mine"
+
+
+def test_open_mesh_works_for_images_but_not_the_sdf_loss(tmp_path):
+    import trimesh
+
+    tm = trimesh.load(SPOT, force="mesh", process=False)
+    tm.merge_vertices()
+    keep = np.ones(len(tm.faces), bool)
+    keep[:200] = False  # punch a hole
+    open_mesh = tmp_path / "open.ply"
+    trimesh.Trimesh(tm.vertices, tm.faces[keep], process=False).export(open_mesh)
+    with pytest.raises(RunError, match="closed"):
+        Reconstruction(str(open_mesh), str(tmp_path / "a"), small(w_sdf=2000.0))
+    report = fit(str(open_mesh), str(tmp_path / "b"), small(iters=5), progress=False)
+    assert report["faces"] > 0 and report["reference_closed"] is False
+
+
+def test_sdf_loss_on_a_closed_mesh(tmp_path):
+    report = fit(SPOT, str(tmp_path / "s"), small(iters=10, w_sdf=2000.0), progress=False)
+    hist = np.asarray(json.loads((tmp_path / "s" / "metrics.json").read_text())["final_losses"])
+    assert report["reference_closed"] is True and hist[6] > 0
+
+
+def test_cli_fit_reports_errors(tmp_path, capsys):
+    from mi_flexicubes.cli import main
+
+    assert main(["fit", str(tmp_path / "missing.obj"), "--out", str(tmp_path / "o")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["fit", SPOT, "--res", "0", "--out", str(tmp_path / "o")])

@@ -1,0 +1,103 @@
+"""The flexicubes Mitsuba shape plugin."""
+
+import os
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+import mi_flexicubes as mf
+from mi_flexicubes import render as R
+
+XML = """<scene version="3.0.0">
+  <shape type="flexicubes" id="fc">
+    <integer name="resolution" value="10"/>
+    <point name="bbox_min" x="-2" y="-2" z="-2"/>
+    <point name="bbox_max" value="2"/>
+    <string name="init" value="{init}"/>
+    <bsdf type="diffuse"/>
+  </shape>
+</scene>"""
+
+
+def test_loads_from_dict_and_xml():
+    s = mi.load_dict({"type": "scene", "obj": {"type": "flexicubes", "resolution": 8, "bsdf": {"type": "diffuse"}}})
+    keys = set(mi.traverse(s).keys())
+    assert {f"obj.{k}" for k in ("sdf", "alpha", "beta", "gamma", "deform")} <= keys
+    shape = s.shapes()[0]
+    assert shape.fc.resolution == (8, 8, 8) and shape.vertex_count() >= shape.adapter.vertex_count > 0
+    s2 = mi.load_string(XML.format(init="sphere"))
+    shape2 = s2.shapes()[0]
+    np.testing.assert_allclose(shape2.fc.grid.bbox_min, [-2, -2, -2])
+    bb = s2.bbox()
+    assert 1.0 < bb.max.x < 1.3  # sphere of radius 0.6 * 2
+
+
+def test_update_re_extracts_and_rebuilds_the_scene():
+    views = R.fibonacci_views(1, 3.2)
+    scene = mi.load_dict(R.mask_scene_dict({"type": "flexicubes", "resolution": 16}, views, 48, 40.0))
+    params = mi.traverse(scene)
+    shape = scene.shapes()[0]
+    before = (shape.adapter.vertex_count, float(dr.mean(R.render_mask(scene, 0, spp=16).array)[0]))
+    params["object.sdf"] = params["object.sdf"] + 0.15  # radius 0.6 -> 0.45
+    params.update()
+    after = (shape.adapter.vertex_count, float(dr.mean(R.render_mask(scene, 0, spp=16).array)[0]))
+    assert after[0] < before[0]
+    assert after[1] == pytest.approx(before[1] * (0.45 / 0.6) ** 2, rel=0.1)
+
+
+def test_init_from_files(tmp_path):
+    fc = mf.FlexiCubes(10, bbox=((-2,) * 3, (2,) * 3))
+    s = (np.linalg.norm(fc.grid_vertices.numpy().T, axis=1) - 1.5).astype(np.float32)
+    np.save(tmp_path / "g.npy", s)
+    np.savez(tmp_path / "g.npz", sdf=s)
+    for name in ("g.npy", "g.npz"):
+        shape = mi.load_string(XML.format(init=tmp_path / name)).shapes()[0]
+        np.testing.assert_array_equal(shape.sdf.numpy(), s)
+    mesh = os.path.join(os.path.dirname(__file__), "data", "meshes", "spot.obj")
+    scene = mi.load_string(XML.format(init=mesh))
+    import trimesh
+
+    ref = trimesh.load(mesh, force="mesh", process=False).bounds
+    bb = scene.bbox()
+    cell = 0.4
+    np.testing.assert_allclose([bb.min.x, bb.min.y, bb.min.z], ref[0], atol=cell)
+    np.testing.assert_allclose([bb.max.x, bb.max.y, bb.max.z], ref[1], atol=cell)
+    np.save(tmp_path / "bad.npy", s[:-1])
+    for bad in ("nope.npy", str(tmp_path / "bad.npy")):
+        with pytest.raises(Exception, match="init"):
+            mi.load_string(XML.format(init=bad))
+
+
+def test_no_recompiles_after_warm_up_when_the_topology_changes():
+    """Kernel history: after warm-up, new vertex and face counts compile nothing."""
+    views = R.fibonacci_views(2, 3.2)
+    scene = mi.load_dict(R.mask_scene_dict({"type": "flexicubes", "resolution": 20}, views, 32, 40.0))
+    params = mi.traverse(scene)
+    opt = mi.ad.Adam(lr=0.02)
+    for k in ("sdf", "deform", "alpha", "beta", "gamma"):
+        opt[f"object.{k}"] = params[f"object.{k}"]
+    params.update(opt)
+    # a random target per run, so kernels cannot come from an earlier run's disk cache
+    rng = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
+    target = float(rng.uniform(0.3, 0.7))
+    shape = scene.shapes()[0]
+    counts, misses = [], []
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        for it in range(7):
+            dr.kernel_history()
+            m = R.render_mask(scene, it % 2, params, spp=2, seed=it)
+            loss = dr.mean(dr.abs(m.array - target)) + dr.sum(shape.result.l_dev) / dr.opaque(
+                mi.Float, dr.width(shape.result.l_dev))
+            dr.backward(loss)
+            opt.step()
+            params.update(opt)
+            h = dr.kernel_history()
+            misses.append(sum(1 for k in h if k.get("cache_hit", 1) == 0))
+            counts.append(shape.adapter.vertex_count)
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert len(set(counts[2:])) > 1, counts  # the topology did change
+    assert misses[2:] == [0] * 5, misses
