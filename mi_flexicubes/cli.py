@@ -1,8 +1,13 @@
-"""Command line: ``mi-flexicubes demo`` and ``mi-flexicubes extract``.
+"""Command line: ``mi-flexicubes demo | fit | extract | shapes``.
 
-``extract`` samples a built-in SDF on a grid, extracts the FlexiCubes mesh,
-writes it as PLY and prints its statistics; ``demo`` does the same for the
-torus, the sphere and (with QEF) the rotated cube, at 64^3 by default.
+* ``demo``: a short reconstruction of the bundled Spot mesh (by default
+  32^3, 300 iterations, 8 views of 64^2: a few minutes on two cores), with
+  its mesh, renders and metrics under ``--out``;
+* ``fit``: the full reconstruction (:mod:`mi_flexicubes.fit`);
+* ``extract``: sample a built-in SDF, extract the FlexiCubes mesh, write a PLY
+  and print its statistics;
+* ``shapes``: ``extract`` for the torus, the sphere and (with QEF) the
+  rotated cube.
 """
 
 from __future__ import annotations
@@ -58,7 +63,40 @@ def cmd_extract(args):
     return 0
 
 
+DEMO_MESH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                         "tests", "data", "meshes", "spot.obj")
+
+
 def cmd_demo(args):
+    import mi_flexicubes as mf
+
+    mf.select_variant(args.variant)
+    from .fit import FitConfig, RunError, fit
+
+    if not os.path.isfile(DEMO_MESH):
+        print(f"mi-flexicubes demo: the bundled mesh {DEMO_MESH} is missing", file=sys.stderr)
+        return 2
+    cfg = FitConfig(res=args.res, iters=args.iters, views=8, image_size=args.image_size,
+                    checkpoint_every=50, snapshot_every=25)
+    print(f"reconstructing {DEMO_MESH} at {args.res}^3 from 8 rendered views "
+          f"({args.iters} iterations) into {args.out}")
+    try:
+        report = fit(DEMO_MESH, args.out, cfg, resume=args.resume)
+    except RunError as e:
+        print(f"mi-flexicubes demo: {e}", file=sys.stderr)
+        return 2
+    m = report["metrics"]
+    print(json.dumps({"faces": report["faces"], "mask_iou": round(report["mask_iou"], 4),
+                      "chamfer": m["cd"], "f1": round(m["f1"], 3),
+                      "non_manifold_edges": m["non_manifold_edges"]}, indent=2))
+    print(f"mesh: {os.path.join(args.out, 'mesh.ply')}; renders: {os.path.join(args.out, 'renders')}; "
+          f"metrics: {os.path.join(args.out, 'metrics.json')}")
+    ok = m["non_manifold_edges"] == 0 and report["mask_iou"] > 0.8
+    print("demo ok" if ok else "DEMO FAILED: the reconstruction did not converge")
+    return 0 if ok else 1
+
+
+def cmd_shapes(args):
     os.makedirs(args.out, exist_ok=True)
     report = {}
     for shape, qef in (("torus", False), ("sphere", False), ("cube", True)):
@@ -111,9 +149,15 @@ def main(argv=None):
     e.add_argument("--res", type=int, default=64)
     e.add_argument("--qef", action="store_true", help="QEF placement with the analytic gradient")
     e.add_argument("--out", default="out/mesh.ply")
-    d = sub.add_parser("demo", help="extract the built-in shapes and print their statistics")
+    d = sub.add_parser("shapes", help="extract the built-in shapes and print their statistics")
     d.add_argument("--res", type=int, default=64)
-    d.add_argument("--out", default="out/demo")
+    d.add_argument("--out", default="out/shapes")
+    dm = sub.add_parser("demo", help="a short reconstruction of the bundled Spot mesh")
+    dm.add_argument("--res", type=int, default=32)
+    dm.add_argument("--iters", type=int, default=300)
+    dm.add_argument("--image-size", dest="image_size", type=int, default=64)
+    dm.add_argument("--out", default="out/demo")
+    dm.add_argument("--resume", action="store_true", help="continue an interrupted demo")
     fp = sub.add_parser("fit", help="reconstruct a reference mesh or image folder by inverse rendering")
     fp.add_argument("reference", help="a mesh file (.obj, .ply, ...) or a folder with masks and cameras.json")
     fp.add_argument("--res", type=int, default=64)
@@ -133,7 +177,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     if getattr(args, "res", 1) < 1:
         p.error(f"--res: expected an integer >= 1, got {args.res}")
-    return {"extract": cmd_extract, "demo": cmd_demo, "fit": cmd_fit}[args.cmd](args)
+    return {"extract": cmd_extract, "shapes": cmd_shapes, "demo": cmd_demo, "fit": cmd_fit}[args.cmd](args)
 
 
 if __name__ == "__main__":

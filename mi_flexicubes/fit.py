@@ -305,6 +305,8 @@ class Reconstruction:
         shape = {"type": "flexicubes", "resolution": cfg.res, "init": init, "training": True}
         self.scene = mi.load_dict(R.mask_scene_dict(shape, self.poses, self.size, self.fov))
         self.shape = self.scene.shapes()[0]
+        self.shape.adapter.detach = True
+        self.shape.extract()
         self.params = mi.traverse(self.scene)
         self.keys = [f"object.{k}" for k in PARAMS]
         self.opt = mi.ad.Adam(lr=cfg.lr_weights)
@@ -388,12 +390,9 @@ class Reconstruction:
     # ---- one iteration
     def step(self, it):
         cfg = self.cfg
-        self.params.update(self.opt)  # re-extracts the mesh (training split)
+        self.params.update(self.opt)  # re-extracts the mesh (training split), one BVH rebuild
         result = self.shape.result
-        vb = dr.detach(self.shape.vertex_positions_buffer())
-        dr.enable_grad(vb)
-        self.params["object.vertex_positions"] = vb
-        self.params.update()
+        vb = self.shape.adapter.leaf  # detached, grad-enabled vertex buffer the renders use
         rng = np.random.default_rng([cfg.seed, it])
         views = rng.choice(len(self.poses), size=min(cfg.batch, len(self.poses)), replace=False)
         l_mask = l_depth = 0.0
@@ -473,11 +472,17 @@ class Reconstruction:
         return self.finish()
 
     # ---- outputs
+    def _set_mesh(self, training: bool):
+        """Extract with the given split and rebuild the scene around it."""
+        res = self.shape.extract(training=training)
+        self.params["object.vertex_positions"] = self.shape.vertex_positions_buffer()
+        self.params.update()  # the scene rebuilds its BVH
+        return res
+
     def final_mesh(self):
         """The inference-mode mesh in the reference's coordinates: (V, 3), (F, 3)."""
-        res = self.shape.extract(training=False)
-        v, f = res.numpy()
-        self.shape.extract()  # back to the training split
+        v, f = self._set_mesh(training=False).numpy()
+        self._set_mesh(training=True)
         return v / self.scale + self.center, f
 
     def finish(self):
@@ -490,7 +495,10 @@ class Reconstruction:
             tmp = path + ".tmp" + os.path.splitext(name)[1]
             tm.export(tmp)
             os.replace(tmp, path)
+        self._set_mesh(training=False)
         self._write_renders()
+        iou = self._mask_iou()
+        self._set_mesh(training=True)
         report = {"iterations": self.cfg.iters, "history_columns": ["iteration", "loss", "mask", "depth",
                                                                      "l_dev", "sign", "sdf"],
                   "final_losses": self.history[-1] if self.history else None,
@@ -502,7 +510,7 @@ class Reconstruction:
             vn = (v - self.center) * self.scale
             report["metrics"] = mesh_metrics(vn, f, rv, rf) if len(f) else None
             report["reference_closed"] = self.closed
-        report["mask_iou"] = self._mask_iou()
+        report["mask_iou"] = iou
         _atomic_json(os.path.join(self.out, "metrics.json"), report)
         hist = np.asarray(self.history)
         np.savetxt(os.path.join(self.out, "losses.csv"), hist, delimiter=",",
@@ -520,8 +528,6 @@ class Reconstruction:
     def _write_renders(self):
         d = os.path.join(self.out, "renders")
         os.makedirs(d, exist_ok=True)
-        self.shape.extract(training=False)
-        self.params.update()
         for i in range(len(self.poses)):
             m = R.render_mask(self.scene, i, spp=16, seed=2000 + i).numpy()
             r = self.ref_mask[i]
@@ -530,8 +536,6 @@ class Reconstruction:
         if self.snapshots:
             strip = np.concatenate([s for _, s in self.snapshots[-12:]], axis=1)
             _write_png(os.path.join(self.out, "evolution.png"), strip)
-        self.shape.extract()
-        self.params.update()
 
 
 def _write_png(path, gray):

@@ -70,7 +70,8 @@ def sensor_dict(to_world, size: int, fov: float) -> dict:
 def mask_scene_dict(shape: dict, views, size: int, fov: float, sppp: int = 1) -> dict:
     """A scene rendering ``1 - mask`` of ``shape`` from each view (one sensor each)."""
     d = {"type": "scene",
-         "integrator": {"type": "prb_projective", "max_depth": 1, "sppi": 0, "sppc": 0, "sppp": int(sppp)},
+         "integrator": {"type": "prb_projective", "max_depth": 1, "sppi": 0, "sppc": 0, "sppp": int(sppp),
+                        "guiding": "none"},
          "env": {"type": "constant", "radiance": {"type": "rgb", "value": 1.0}},
          "object": dict(shape, bsdf={"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}})}
     for i, T in enumerate(views):

@@ -57,6 +57,12 @@ class MeshAdapter:
         self.mesh = mesh
         self.capacity = int(capacity)
         self.vertex_count = 0
+        #: write a detached, grad-enabled copy of the vertices (``leaf``)
+        #: instead of the differentiable ones: renderers then accumulate
+        #: their gradient there, and the caller carries it through the
+        #: extraction itself (see :mod:`mi_flexicubes.fit`)
+        self.detach = False
+        self.leaf = None
 
     def write(self, vertices: mi.Point3f, faces: mi.Vector3u) -> None:
         n = dr.width(vertices)
@@ -69,8 +75,13 @@ class MeshAdapter:
         # Local mode: the default adjoint would make n a kernel literal (see extract._gather_var)
         padded = dr.gather(mi.Point3f, vertices, dr.select(i < dr.opaque(mi.UInt32, n), i, 0),
                            mode=dr.ReduceMode.Local)
+        flat = dr.ravel(padded)
+        if self.detach:
+            flat = dr.detach(flat)
+            dr.enable_grad(flat)
+        self.leaf = flat if self.detach else None
         params = mi.traverse(self.mesh)
-        params["vertex_positions"] = dr.ravel(padded)
+        params["vertex_positions"] = flat
         params["faces"] = dr.ravel(faces)
         params.update()
         self.vertex_count = n

@@ -206,6 +206,8 @@ def main():
     lines = [
         "# Benchmarks",
         "",
+        "## Extraction",
+        "",
         "Written by `scripts/bench_extract.py` (" + time.strftime("%Y-%m-%d") + "); do not edit by hand.",
         "",
         f"Machine: {info}. Variant `llvm_ad_rgb` (CPU).",
@@ -217,8 +219,6 @@ def main():
         "`loss = sum |v|^2 + mean(L_dev)`; its parameters persist and their gradients are cleared after each "
         "step, as in an optimisation loop (all five gradients are dense: 1.7 GB at 256^3). Peak memory is the growth of the process's peak RSS during the "
         "measurement (the SDF grid and, for `train`, the input arrays are allocated before it).",
-        "",
-        "## Extraction",
         "",
         "| res | SDF | faces | grid (s) | extract (s) | skimage MC (s) | extract / MC | train fwd+bwd (s) |"
         " peak MB extract | peak MB MC | peak MB train |",
@@ -264,11 +264,11 @@ def main():
                     f"| {res}^3 | {shape} | {res ** 3} | {r['surface_cubes']} | {r['dual_vertices']} | "
                     f"{r['quads']} | {mode} forward | {ph.get('dense', 0):.4f} | {ph.get('surface', 0):.4f} | "
                     f"{ph.get('vertices', 0):.4f} | {ph.get('quads', 0):.4f} | {ph.get('dense', 0) / tot:.0%} |")
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from _bench_doc import write_section
+
     os.makedirs(os.path.dirname(a.out), exist_ok=True)
-    tmp = a.out + ".tmp"
-    with open(tmp, "w") as fh:
-        fh.write("\n".join(lines) + "\n")
-    os.replace(tmp, a.out)
+    write_section("extract", "\n".join(lines[2:]), a.out)
     print(f"wrote {a.out}")
     return 0
 

@@ -11,8 +11,8 @@ from mi_flexicubes.cli import main
 ROOT = os.path.dirname(os.path.dirname(__file__))
 
 
-def test_demo_writes_closed_meshes(tmp_path, capsys):
-    assert main(["demo", "--res", "16", "--out", str(tmp_path)]) == 0
+def test_shapes_writes_closed_meshes(tmp_path, capsys):
+    assert main(["shapes", "--res", "16", "--out", str(tmp_path)]) == 0
     stats = json.loads((tmp_path / "stats.json").read_text())
     assert set(stats) == {"torus.ply", "sphere.ply", "cube_qef.ply"}
     for name, st in stats.items():
@@ -36,3 +36,10 @@ def test_readme_commands_and_ci_agree():
     assert len(cmds) == 2
     ci = open(os.path.join(ROOT, ".ci", "run")).read()
     assert cmds[1] in ci
+
+
+def test_demo_reconstructs(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--res", "24", "--iters", "100", "--image-size", "48", "--out", str(out)]) == 0
+    assert "demo ok" in capsys.readouterr().out
+    assert (out / "mesh.ply").exists() and (out / "metrics.json").exists()

@@ -1,0 +1,192 @@
+#!/usr/bin/env python
+"""Benchmark the reconstruction loop: time per iteration and final quality.
+
+1. Seconds per iteration at 64^3 with 8 views of 128^2 and of 256^2 (all 8
+   views rendered per iteration), split into extraction, scene update, render
+   (forward) and backward (render adjoints, the extraction's backward and
+   Adam), median of several iterations after warm-up.
+2. Reconstruction quality (metrics of mi_flexicubes.metrics) after
+   ``--iters`` iterations at 64^3 on the meshes of ../shared/meshes (where
+   that folder exists; the bundled spot.obj otherwise), with and without the
+   SDF loss, beside the paper's Table 2 FlexiCubes row at 64^3.
+
+Writes its sections of docs/benchmarks.md.
+
+    .venv/bin/python scripts/bench_fit.py [--iters 1000] [--meshes spot block ...] [--skip-quality]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+SHARED = os.path.join(os.path.dirname(ROOT), "shared", "meshes")
+BUNDLED = os.path.join(ROOT, "tests", "data", "meshes")
+PAPER = dict(cd=4.87e-5, f1=0.70, ecd=0.71e-2, ef1=0.43, sa_lt_10deg_pct=1.97)
+
+
+def timing(size, iters=6):
+    import drjit as dr
+
+    from mi_flexicubes import fit as F
+
+    d = tempfile.mkdtemp()
+    rec = F.Reconstruction(os.path.join(BUNDLED, "spot.obj"), os.path.join(d, "run"),
+                           F.FitConfig(res=64, iters=1000, views=8, image_size=size, batch=8))
+    phases = {k: [] for k in ("extraction", "scene update", "render", "backward", "total")}
+    # instrument one step by hand (the same operations as Reconstruction.step)
+    orig_render, orig_backward = F.R.render_mask, dr.backward
+    acc = {}
+
+    def timed(name, fn):
+        def wrap(*a, **kw):
+            t = time.perf_counter()
+            out = fn(*a, **kw)
+            dr.eval(out) if name == "render" else None
+            dr.sync_thread()
+            acc[name] = acc.get(name, 0.0) + time.perf_counter() - t
+            return out
+        return wrap
+
+    F.R.render_mask = timed("render", orig_render)
+    F.dr.backward = timed("backward", orig_backward)
+    shape = rec.shape
+    orig_extract = shape.extract
+
+    def extract(*a, **kw):
+        t = time.perf_counter()
+        res = shape.fc.extract(shape.sdf, alpha=shape.alpha, beta=shape.beta, gamma=shape.gamma,
+                               deform=shape.deform, training=shape.training)
+        dr.eval(res.vertices, res.faces, res.l_dev)
+        dr.sync_thread()
+        acc["extraction"] = acc.get("extraction", 0.0) + time.perf_counter() - t
+        t = time.perf_counter()
+        shape.result = res
+        shape.adapter.write(res.vertices, res.faces)
+        acc["scene update"] = acc.get("scene update", 0.0) + time.perf_counter() - t
+        return res
+
+    shape.extract = extract
+    try:
+        for it in range(iters + 2):
+            acc.clear()
+            t = time.perf_counter()
+            rec.step(it)
+            dr.sync_thread()
+            total = time.perf_counter() - t
+            if it >= 2:
+                for k in ("extraction", "render", "backward"):
+                    phases[k].append(acc.get(k, 0.0))
+                phases["total"].append(total)
+                phases["scene update"].append(total - sum(acc.get(k, 0.0) for k in ("extraction", "render",
+                                                                                     "backward")))
+    finally:
+        F.R.render_mask, F.dr.backward = orig_render, orig_backward
+        shape.extract = orig_extract
+    return {k: statistics.median(v) for k, v in phases.items()}
+
+
+def quality(mesh, iters, w_sdf):
+    from mi_flexicubes.fit import FitConfig, fit
+
+    d = tempfile.mkdtemp()
+    t = time.perf_counter()
+    rep = fit(mesh, os.path.join(d, "run"), FitConfig(res=64, iters=iters, views=8, image_size=128,
+                                                      w_sdf=w_sdf), progress=False)
+    rep["seconds"] = time.perf_counter() - t
+    return rep
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--iters", type=int, default=1000)
+    ap.add_argument("--meshes", nargs="*", default=None)
+    ap.add_argument("--skip-timing", action="store_true")
+    ap.add_argument("--skip-quality", action="store_true")
+    ap.add_argument("--sdf-loss", nargs="*", default=None, help="meshes to also run with the SDF loss")
+    a = ap.parse_args()
+    import mi_flexicubes as mf
+
+    mf.select_variant("llvm_ad_rgb")
+    from _bench_doc import write_section
+    from bench_extract import machine_info
+
+    info = machine_info()
+    if not a.skip_timing:
+        rows = []
+        for size in (128, 256):
+            ph = timing(size)
+            print(size, ph, flush=True)
+            rows.append(f"| {size}^2 | " + " | ".join(f"{ph[k]:.3f}" for k in ("extraction", "scene update",
+                                                                                   "render", "backward", "total"))
+                        + " |")
+        write_section("fit-timing", "\n".join([
+            "## Reconstruction: seconds per iteration",
+            "",
+            f"Written by `scripts/bench_fit.py` ({time.strftime('%Y-%m-%d')}). Machine: {info}.",
+            "",
+            "64^3 grid, spot.obj, all 8 views rendered per iteration (`batch 8`), `prb_projective` with "
+            "sppi = sppc = 0, spp 4, spp_grad 1, sppp 1, plus the differentiable depth pass. Median of 6 "
+            "iterations after 2 warm-up ones. `render` is the forward renders (mask and depth), `backward` the "
+            "render adjoints, the extraction's backward and nothing else; `scene update` is the rest (writing "
+            "the mesh, rebuilding the BVH, the regularisers and the Adam step).",
+            "",
+            "| image | extraction (s) | scene update + rest (s) | render (s) | backward (s) | total (s) |",
+            "|---|---|---|---|---|---|",
+            *rows,
+            "",
+            "Target: <= 0.5 s per iteration at 128^2. The default `batch 4` renders half the views per "
+            "iteration, which halves render and backward.",
+        ]))
+    if a.skip_quality:
+        return 0
+    if a.meshes:
+        meshes = a.meshes
+    elif os.path.isdir(SHARED):
+        meshes = sorted(os.path.splitext(f)[0] for f in os.listdir(SHARED) if f.endswith(".obj"))
+    else:
+        print(f"{SHARED} not found: using the bundled spot.obj only")
+        meshes = ["spot"]
+    rows = []
+    results = {}
+    for name in meshes:
+        path = os.path.join(SHARED, name + ".obj")
+        if not os.path.isfile(path):
+            path = os.path.join(BUNDLED, name + ".obj")
+        for w_sdf in ([0.0, 2000.0] if (a.sdf_loss is None or name in a.sdf_loss) else [0.0]):
+            r = quality(path, a.iters, w_sdf)
+            m = r["metrics"]
+            results[f"{name}/{w_sdf}"] = r
+            print(name, w_sdf, json.dumps(m), flush=True)
+            fmt = lambda x, p: "-" if x is None else f"{x:.{p}}"  # noqa: E731
+            rows.append(f"| {name} | {'2000' if w_sdf else 'off'} | {fmt(m['cd'], '3g')} | {fmt(m['f1'], '2f')} | "
+                        f"{fmt(m['ecd'], '3g')} | {fmt(m['ef1'], '2f')} | {m['in_gt_5deg_pct']:.1f} | "
+                        f"{m['sa_lt_10deg_pct']:.2f} | {m['non_manifold_edges']} / {m['non_manifold_vertices']} | "
+                        f"{r['faces']} |")
+    write_section("fit-quality", "\n".join([
+        "## Reconstruction quality at 64^3",
+        "",
+        f"Written by `scripts/bench_fit.py` ({time.strftime('%Y-%m-%d')}), {a.iters} iterations, 8 views of "
+        "128^2 (4 per iteration), mask + depth losses and the regularisers with their defaults "
+        "(`mi_flexicubes/fit.py`); shapes scaled to a longest side of 1.8 in [-1, 1]^3. Metrics as defined in "
+        "`mi_flexicubes/metrics.py` (CD: sum of the two mean squared nearest-neighbour distances over 100k "
+        "points; F1 at 0.003; ECD/EF1 on crease points, EF1 at 0.005).",
+        "",
+        "| mesh | SDF loss | CD | F1 | ECD | EF1 | IN>5 % | SA<10 % | non-manifold e / v | faces |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+        *rows,
+        f"| paper, Table 2, FlexiCubes 64^3 | yes | {PAPER['cd']:.3g} | {PAPER['f1']:.2f} | {PAPER['ecd']:.3g} | "
+        f"{PAPER['ef1']:.2f} | - | {PAPER['sa_lt_10deg_pct']:.2f} | 0 / 0 | - |",
+    ]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
