@@ -475,8 +475,7 @@ class Reconstruction:
     def _set_mesh(self, training: bool):
         """Extract with the given split and rebuild the scene around it."""
         res = self.shape.extract(training=training)
-        self.params["object.vertex_positions"] = self.shape.vertex_positions_buffer()
-        self.params.update()  # the scene rebuilds its BVH
+        self.shape.adapter.commit(self.params, "object.vertex_positions")
         return res
 
     def final_mesh(self):

@@ -86,6 +86,14 @@ class MeshAdapter:
         params.update()
         self.vertex_count = n
 
+    def commit(self, scene_params, key: str) -> None:
+        """Make the scene rebuild its acceleration structure around the mesh
+        written last, when that write happened outside a scene-level
+        ``params.update()`` (``key``: the mesh's ``vertex_positions`` key in
+        ``scene_params``)."""
+        scene_params[key] = self.mesh.vertex_positions_buffer()
+        scene_params.update()
+
 
 def _point(props, name, default):
     if name in props:
