@@ -154,6 +154,20 @@ def _compact(src, k, surf):
     return dr.custom(_SurfaceCompact, src, surf, k)
 
 
+def grid_position(grid, deform, ix, iy, iz, vid):
+    """Deformed position of grid vertex ``vid`` = (ix, iy, iz) (UInt32 or Float
+    coordinates): ``bbox_min + (i, j, k) cell + tanh(deform) cell / 2``."""
+    lo = [float(x) for x in grid.bbox_min]
+    cell = [float(x) for x in grid.cell]
+    coords = []
+    for a, c in enumerate((ix, iy, iz)):
+        x = lo[a] + mi.Float(c) * cell[a]
+        if deform is not None:
+            x = x + dr.tanh(dr.gather(mi.Float, deform, vid * 3 + a)) * (0.5 * cell[a])
+        coords.append(x)
+    return mi.Point3f(*coords)
+
+
 class _Corners:
     """SDF, position, weight and features at the 8 corners of one cube per lane."""
 
@@ -162,22 +176,12 @@ class _Corners:
         rx, ry, _ = grid.res
         v0 = cube + iy + (rx + ry + 1) * iz
         sx, sy, sz = grid.vertex_strides
-        lo = [float(x) for x in grid.bbox_min]
-        cell = [float(x) for x in grid.cell]
-        base = [mi.Float(ix), mi.Float(iy), mi.Float(iz)]
         self.s, self.p, self.alpha, self.f = [], [], [], []
         for c in range(8):
             ox, oy, oz = (int(o) for o in tables.CORNER_OFFSETS[c])
             vid = v0 + (ox * sx + oy * sy + oz * sz)
             self.s.append(dr.gather(mi.Float, inp["sdf"], vid))
-            coords = []
-            for a, o in enumerate((ox, oy, oz)):
-                x = lo[a] + (base[a] + o) * cell[a]
-                if inp["deform"] is not None:
-                    d = dr.gather(mi.Float, inp["deform"], vid * 3 + a)
-                    x = x + dr.tanh(d) * (0.5 * cell[a])
-                coords.append(x)
-            self.p.append(mi.Point3f(*coords))
+            self.p.append(grid_position(grid, inp["deform"], ix + ox, iy + oy, iz + oz, vid))
             if alpha_s is not None:
                 self.alpha.append(_activate_weight(
                     _gather_var(mi.Float, alpha_s, surf_index * 8 + c), inp["weight_scale"]))
@@ -213,7 +217,7 @@ def _empty(n_features):
 
 def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
                     qef_reg_scale: float = 1e-3, stats: dict | None = None,
-                    timings: dict | None = None) -> dict:
+                    timings: dict | None = None, keep: dict | None = None) -> dict:
     """Extract the FlexiCubes mesh.
 
     Args:
@@ -228,6 +232,8 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
             over all cubes; ``surface``: ambiguity and the cube map;
             ``vertices``; ``quads``: quads and triangles). Syncs the device
             between phases, so only for measurements.
+        keep: if a dict, receives the intermediate arrays that the
+            tetrahedral mesh builds on (:mod:`mi_flexicubes.tetmesh`).
 
     Returns:
         dict with ``vertices`` (Point3f), ``faces`` (Vector3u), ``l_dev``
@@ -279,9 +285,13 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
     nv = dr.gather(UInt32, T["nv"], case_r)
     vbase = dr.prefix_sum(nv)
     dr.eval(case_s, case_r, nv, vbase)
+    if keep is not None:
+        keep.update(case=case, surf=surf, case_s=case_s, case_r=case_r, invert=invert, vbase=vbase)
     del case
     cube_to_surf = dr.empty(UInt32, n_cubes)
     dr.scatter(cube_to_surf, dr.arange(UInt32, n_surf), surf)
+    if keep is not None:
+        keep.update(cube_to_surf=cube_to_surf)
     # per-surface-cube copies of the weights (gradients written densely in one pass)
     alpha_s, beta_s, gamma_s = (_compact(inp[name], k, surf)
                                 for name, k in (("alpha", 8), ("beta", 12), ("gamma", 1)))
@@ -338,6 +348,8 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
     l_dev = sum(dr.select(a, dr.abs(d - mean), 0.0) for a, d in zip(owned, dist)) / count
     dr.eval(verts, l_dev, *feats)
     timer.mark("vertices")
+    if keep is not None:
+        keep.update(verts=verts, n_dual=n_dual)
 
     # 4. Quads: the interior sign-change edge at each surface cube's lower corner.
     qslot = dr.arange(UInt32, 3 * n_surf)
@@ -397,11 +409,15 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
         g_main = g_anti = Float(1)
     # On a tie take the diagonal kaolin takes, so both give the same mesh.
     tie_anti = flip ^ (a2 == 1)
+    if keep is not None:
+        keep.update(quad_surf=s2, quad_axis=a2, quad_lower_inside=lower_inside, quad_r=(r0, r1, r2, r3))
 
     if not training:
         use_main = (dr.detach(g_main) > dr.detach(g_anti)) | (
             (dr.detach(g_main) == dr.detach(g_anti)) & ~tie_anti)
         dr.eval(r0, r1, r2, r3, use_main)
+        if keep is not None:
+            keep.update(quad_use_main=use_main)
         fid = dr.arange(UInt32, 2 * n_quads)
         q = fid >> 1
         second = (fid & 1) == 1

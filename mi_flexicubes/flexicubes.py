@@ -92,7 +92,7 @@ class FlexiCubes:
 
     def extract(self, sdf, *, alpha=None, beta=None, gamma=None, deform=None, features=None,
                 training: bool = False, grad_func=None, weight_scale: float = 0.99,
-                qef_reg_scale: float = 1e-3) -> FlexiCubesMesh:
+                qef_reg_scale: float = 1e-3, tetmesh: bool = False):
         """Extract the surface ``sdf = 0`` (inside where ``sdf < 0``).
 
         Args:
@@ -111,9 +111,12 @@ class FlexiCubes:
                 of a fixed SDF; not differentiable, inference only).
             weight_scale: in (0, 1), the range of the weight activations.
             qef_reg_scale: > 0, pull of the QEF towards the centroid.
+            tetmesh: return a tetrahedral mesh of the inside instead
+                (:mod:`mi_flexicubes.tetmesh`); not with ``grad_func`` or ``features``.
 
         Returns:
-            :class:`FlexiCubesMesh`; empty arrays when the field has no surface.
+            :class:`FlexiCubesMesh` (or :class:`~mi_flexicubes.tetmesh.FlexiCubesTetMesh`
+            with ``tetmesh``); empty arrays when the field has no surface.
 
         Raises:
             ValueError: naming the argument, for wrong shapes or widths, NaN or
@@ -132,6 +135,8 @@ class FlexiCubes:
             raise ValueError(f"grad_func: expected a callable or None, got {type(grad_func).__name__}")
         if grad_func is not None and training:
             raise ValueError("training: QEF placement (grad_func) is inference-only; pass training=False")
+        if tetmesh and (grad_func is not None or features is not None):
+            raise ValueError("tetmesh: tetrahedral output takes neither grad_func nor features")
         inp = dict(
             sdf=as_flat("sdf", sdf, nv, 1, vs, check_finite=True),
             alpha=None if alpha is None else as_flat("alpha", alpha, nc, 8, cs),
@@ -144,6 +149,16 @@ class FlexiCubes:
             nf = feature_channels("features", features, nv, vs)
             inp["features"] = as_flat("features", features, nv, nf, vs)
             inp["n_features"] = nf
+        if tetmesh:
+            from .tetmesh import FlexiCubesTetMesh, extract_tets
+
+            tet, out = extract_tets(g, inp, training=training)
+            surface = FlexiCubesMesh(vertices=out["vertices"], faces=out["faces"], l_dev=out["l_dev"],
+                                     features=None, num_dual_vertices=out["n_dual"])
+            if tet is None:
+                return FlexiCubesTetMesh(vertices=mi.Point3f(), tets=mi.Vector4u(), num_surface_vertices=0,
+                                         surface=surface)
+            return FlexiCubesTetMesh(surface=surface, **tet)
         out = extract_surface(g, inp, training=training, grad_func=grad_func,
                               qef_reg_scale=float(qef_reg_scale))
         feats = None

@@ -48,6 +48,16 @@ Tetrahedralisation support
 For each configuration and corner, the bit mask of dual vertices whose patch
 has a sign-change edge at that corner (:data:`CORNER_VERTEX_MASK`): the dual
 vertices that bound the region of the cube around that corner.
+
+:data:`INSIDE_EDGE_VERTEX` ``[table, inverted, e]`` names, for a cube edge
+``e`` whose two corners are inside, the dual vertex that a tetrahedral mesh
+uses for this cube around that edge: the patch bounding the inside component
+of the cube that contains the edge (components of inside corners joined by
+cube edges, and across an ambiguous face only in an inverted cube, whose table
+separates the outside corners there). ``table`` is the configuration whose
+table the cube uses (its own, or ``255 - case`` when inverted). Where a
+component touches several patches (the paper's C18 and kin) the smallest is
+taken; :data:`INSIDE_EDGE_AMBIGUOUS` flags those entries.
 """
 
 from __future__ import annotations
@@ -186,3 +196,52 @@ def packed_edge_vertex() -> np.ndarray:
 def sign_change_mask() -> np.ndarray:
     """(256,) uint32: bit ``e`` set where edge ``e`` changes sign."""
     return ((EDGE_VERTEX >= 0) * (1 << np.arange(12))).sum(axis=1).astype(np.uint32)
+
+
+def _inside_edge_tables():
+    table = np.full((256, 2, 12), -1, np.int64)
+    ambiguous = np.zeros((256, 2, 12), bool)
+    for t in range(256):
+        for inverted in (0, 1):
+            case = 255 - t if inverted else t
+            inside = [(case >> c) & 1 for c in range(8)]
+            # union-find over inside corners
+            parent = list(range(8))
+
+            def find(x):
+                while parent[x] != x:
+                    parent[x] = parent[parent[x]]
+                    x = parent[x]
+                return x
+
+            for c0, c1 in EDGE_CORNERS:
+                if inside[c0] and inside[c1]:
+                    parent[find(c0)] = find(c1)
+            if inverted:
+                for f in range(6):
+                    corners = FACES[f][2]
+                    if len(face_segments(case, f)) == 2:  # ambiguous: join its inside diagonal
+                        ins = [c for c in corners if inside[c]]
+                        parent[find(ins[0])] = find(ins[1])
+            for e, (c0, c1) in enumerate(EDGE_CORNERS):
+                if not (inside[c0] and inside[c1]):
+                    continue
+                comp = find(c0)
+                patches = set()
+                for e2, (a, b) in enumerate(EDGE_CORNERS):
+                    k = EDGE_VERTEX[t, e2]
+                    if k < 0:
+                        continue
+                    inner = a if inside[a] else b
+                    if find(inner) == comp:
+                        patches.add(int(k))
+                if patches:
+                    table[t, inverted, e] = min(patches)
+                    ambiguous[t, inverted, e] = len(patches) > 1
+    return table, ambiguous
+
+
+#: (256, 2, 12) int: dual vertex of the inside component around an inside
+#: edge (-1: edge not inside, or a fully inside cube); (256, 2, 12) bool:
+#: the component touches several patches.
+INSIDE_EDGE_VERTEX, INSIDE_EDGE_AMBIGUOUS = _inside_edge_tables()

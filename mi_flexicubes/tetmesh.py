@@ -1,0 +1,254 @@
+r"""Tetrahedral meshes of the inside (``extract(..., tetmesh=True)``).
+
+After Liang and Zhang, as in the FlexiCubes paper (Sec. 4.7). Tet vertices:
+the surface vertices (dual vertices, and in training mode the quad midpoints),
+the grid vertices inside (``s < 0``), and the centres (mean deformed corner) of
+cubes entirely inside. Tets:
+
+* every sign-changing grid edge: the pyramid from its inside end to its quad,
+  split along the surface triangles (2 tets; 4 around the midpoint when
+  training), so the tet mesh is bounded by exactly the extracted surface;
+* every grid edge with both ends inside: 4 tets
+  :math:`(x_0, x_1, p_i, p_{i+1})` around it, where :math:`p_i` is the point
+  of the i-th cube around the edge (counter-clockwise about the edge): its
+  centre when the cube is entirely inside, otherwise the dual vertex that
+  bounds the inside component holding the edge
+  (:data:`mi_flexicubes.tables.INSIDE_EDGE_VERTEX`; this is how cubes with
+  several dual vertices pick the right one).
+
+On an undeformed grid the edges' "diamonds" and pyramids tile the inside:
+faces between neighbouring tets match because both pick their points by the
+same inside component. Where a cube's inside component touches two surface
+patches (the paper's C18 configurations), one of them is taken and the
+interior may keep small gaps or overlaps there (counted by the tests).
+Every tet is positively oriented by construction (before deformation and
+weights move vertices).
+
+Export: Gmsh MSH 2.2 ASCII (:func:`write_msh`, :func:`read_msh`), which Gmsh,
+meshio and ParaView read.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from . import tables
+from .extract import _gather_var, _sel3, extract_surface, grid_position
+
+_TET_TABLE: dict = {}
+
+
+def _inside_table():
+    key = mi.variant()
+    if key not in _TET_TABLE:
+        t = np.maximum(tables.INSIDE_EDGE_VERTEX, 0).astype(np.uint32)  # (256, 2, 12)
+        _TET_TABLE[key] = mi.UInt32(t.ravel())
+    return _TET_TABLE[key]
+
+
+@dataclass
+class FlexiCubesTetMesh:
+    """A tetrahedral mesh of the inside.
+
+    Attributes:
+        vertices: (V,) ``mi.Point3f``, differentiable like the surface.
+        tets: (T,) ``mi.Vector4u``, positively oriented (``(b-a) . ((c-a) x (d-a)) > 0``).
+        num_surface_vertices: the first vertices are the surface's.
+        surface: the :class:`~mi_flexicubes.mesh.FlexiCubesMesh` that bounds it.
+    """
+
+    vertices: mi.Point3f
+    tets: mi.Vector4u
+    num_surface_vertices: int
+    surface: object
+
+    @property
+    def num_vertices(self) -> int:
+        return dr.width(self.vertices)
+
+    @property
+    def num_tets(self) -> int:
+        return dr.width(self.tets)
+
+    def numpy(self):
+        """``(vertices (V, 3) float32, tets (T, 4) int64)``."""
+        v = np.asarray(dr.detach(self.vertices).numpy(), np.float32).T.reshape(-1, 3)
+        t = np.asarray(self.tets.numpy(), np.int64).T.reshape(-1, 4)
+        return np.ascontiguousarray(v), np.ascontiguousarray(t)
+
+    def write_msh(self, path) -> None:
+        write_msh(path, *self.numpy())
+
+
+def _concat_points(parts):
+    """Differentiable concatenation of Point3f arrays."""
+    total = sum(dr.width(p) for p in parts)
+    idx = dr.arange(mi.UInt32, total)
+    out = mi.Point3f(0)
+    start = 0
+    for p in parts:
+        n = dr.width(p)
+        if n:
+            active = (idx >= start) & (idx < start + n)
+            out += _gather_var(mi.Point3f, p, idx - start, active)
+        start += n
+    return out
+
+
+def _concat_u4(parts):
+    total = sum(dr.width(p[0]) for p in parts)
+    out = [dr.empty(mi.UInt32, total) for _ in range(4)]
+    start = 0
+    for p in parts:
+        n = dr.width(p[0])
+        if n:
+            idx = dr.arange(mi.UInt32, n) + start
+            for k in range(4):
+                dr.scatter(out[k], p[k], idx)
+        start += n
+    return mi.Vector4u(*out)
+
+
+def extract_tets(grid, inp: dict, training: bool = False):
+    """Build the tetrahedral mesh; returns (FlexiCubesTetMesh fields as a dict, surface dict)."""
+    keep = {}
+    surf = extract_surface(grid, inp, training=training, keep=keep)
+    if dr.width(surf["faces"]) == 0:
+        return None, surf
+    UInt32 = mi.UInt32
+    rx, ry, rz = grid.res
+    nx, ny = rx + 1, ry + 1
+    strides = grid.vertex_strides
+    cstrides = grid.cube_strides
+    n_surf_v = dr.width(surf["vertices"])
+
+    # inside grid vertices and fully inside cubes, numbered by prefix sums
+    inside = dr.detach(inp["sdf"]) < 0
+    g_index = dr.prefix_sum(mi.UInt32(dr.select(inside, 1, 0)))
+    g_list = dr.compress(inside)
+    n_g = dr.width(g_list)
+    gx = g_list % nx
+    t = g_list // nx
+    g_pos = grid_position(grid, inp["deform"], gx, t % ny, t // ny, g_list)
+    case = keep["case"]
+    full = case == 255
+    c_index = dr.prefix_sum(mi.UInt32(dr.select(full, 1, 0)))
+    c_list = dr.compress(full)
+    center = mi.Point3f()
+    if dr.width(c_list):
+        cx = c_list % rx
+        t = c_list // rx
+        cy, cz = t % ry, t // ry
+        cv0 = c_list + cy + (rx + ry + 1) * cz
+        center = mi.Point3f(0)
+        for c in range(8):
+            ox, oy, oz = (int(o) for o in tables.CORNER_OFFSETS[c])
+            vid = cv0 + (ox * strides[0] + oy * strides[1] + oz * strides[2])
+            center += grid_position(grid, inp["deform"], cx + ox, cy + oy, cz + oz, vid)
+        center = center / 8.0
+    off_g = dr.opaque(UInt32, n_surf_v)
+    off_c = dr.opaque(UInt32, n_surf_v + n_g)
+    vertices = _concat_points([surf["vertices"], g_pos, center])
+
+    # pyramids: each surface triangle with the inside end of its quad's edge
+    faces = surf["faces"]
+    n_f = dr.width(faces)
+    q = dr.arange(UInt32, n_f) >> (2 if training else 1)
+    qs = dr.gather(UInt32, keep["quad_surf"], q)
+    qa = dr.gather(UInt32, keep["quad_axis"], q)
+    lower_in = dr.gather(mi.Bool, keep["quad_lower_inside"], q)
+    cube = dr.gather(UInt32, keep["surf"], qs)
+    ix = cube % rx
+    t = cube // rx
+    iy, iz = t % ry, t // ry
+    v0 = cube + iy + (rx + ry + 1) * iz
+    step = _sel3(qa, UInt32(strides[0]), UInt32(strides[1]), UInt32(strides[2]))
+    apex = dr.select(lower_in, v0, v0 + step)
+    apex_id = off_g + dr.gather(UInt32, g_index, apex)
+    parts = [(faces.x, faces.z, faces.y, apex_id)]
+
+    # diamonds around edges with both ends inside
+    T = _inside_table()
+    vidx = dr.arange(UInt32, grid.n_vertices)
+    vx = vidx % nx
+    t = vidx // nx
+    vy, vz = t % ny, t // ny
+    coords = (vx, vy, vz)
+    res = (rx, ry, rz)
+    for a in range(3):
+        u, v = (a + 1) % 3, (a + 2) % 3
+        ok = ((coords[a] < res[a]) & (coords[u] >= 1) & (coords[u] < res[u])
+              & (coords[v] >= 1) & (coords[v] < res[v]))
+        both = ok & inside & dr.gather(mi.Bool, inside, vidx + strides[a], ok)
+        e = dr.compress(both)
+        if dr.width(e) == 0:
+            continue
+        ex = e % nx
+        t = e // nx
+        ey, ez = t % ny, t // ny
+        cube0 = ex + rx * (ey + ry * ez)  # the cube at offsets (0, 0)
+        su, sv = cstrides[u], cstrides[v]
+        cubes = [cube0 - su - sv, cube0 - sv, cube0, cube0 - su]
+        local = [3, 2, 0, 1]
+        pts = []
+        for i in range(4):
+            cc = dr.gather(UInt32, case, cubes[i])
+            is_full = cc == 255
+            s_i = dr.gather(UInt32, keep["cube_to_surf"], cubes[i], ~is_full)
+            r = dr.gather(UInt32, keep["case_r"], s_i, ~is_full)
+            inv = dr.gather(mi.Bool, keep["invert"], s_i, ~is_full)
+            k = dr.gather(UInt32, T, (r * 2 + dr.select(inv, 1, 0)) * 12 + (4 * a + local[i]), ~is_full)
+            dual = dr.gather(UInt32, keep["vbase"], s_i, ~is_full) + k
+            pts.append(dr.select(is_full, off_c + dr.gather(UInt32, c_index, cubes[i]), dual))
+        g0 = off_g + dr.gather(UInt32, g_index, e)
+        g1 = off_g + dr.gather(UInt32, g_index, e + strides[a])
+        for i in range(4):
+            parts.append((g0, g1, pts[i], pts[(i + 1) % 4]))
+    tets = _concat_u4(parts)
+    return dict(vertices=vertices, tets=tets, num_surface_vertices=n_surf_v), surf
+
+
+def write_msh(path, vertices, tets) -> None:
+    """Write a tetrahedral mesh as Gmsh MSH 2.2 ASCII (1-based node ids), atomically."""
+    v = np.asarray(vertices, np.float64).reshape(-1, 3)
+    t = np.asarray(tets, np.int64).reshape(-1, 4)
+    tmp = str(path) + ".tmp"
+    with open(tmp, "w") as fh:
+        fh.write("$MeshFormat\n2.2 0 8\n$EndMeshFormat\n$Nodes\n%d\n" % len(v))
+        np.savetxt(fh, np.column_stack([np.arange(1, len(v) + 1), v]), fmt="%d %.9g %.9g %.9g")
+        fh.write("$EndNodes\n$Elements\n%d\n" % len(t))
+        ids = np.arange(1, len(t) + 1)
+        np.savetxt(fh, np.column_stack([ids, np.full(len(t), 4), np.full(len(t), 2), np.zeros(len(t), int),
+                                        np.ones(len(t), int), t + 1]), fmt="%d")
+        fh.write("$EndElements\n")
+    os.replace(tmp, path)
+
+
+def read_msh(path):
+    """Read the tetrahedra of a Gmsh MSH 2.2 ASCII file: ``(vertices (V, 3), tets (T, 4))`` (0-based)."""
+    with open(path) as fh:
+        lines = fh.read().split("\n")
+    try:
+        i = lines.index("$MeshFormat")
+        if not lines[i + 1].startswith("2."):
+            raise ValueError(f"path: {path} is MSH {lines[i + 1].split()[0]}, only 2.x ASCII is read")
+        i = lines.index("$Nodes")
+        n = int(lines[i + 1])
+        nodes = np.array([list(map(float, l.split())) for l in lines[i + 2:i + 2 + n]])
+        ids = {int(k): j for j, k in enumerate(nodes[:, 0])}
+        i = lines.index("$Elements")
+        m = int(lines[i + 1])
+        tets = []
+        for l in lines[i + 2:i + 2 + m]:
+            f = list(map(int, l.split()))
+            if f[1] == 4:
+                ntags = f[2]
+                tets.append([ids[x] for x in f[3 + ntags:7 + ntags]])
+    except (ValueError, IndexError, KeyError) as e:
+        raise ValueError(f"path: {path} is not a valid MSH 2.2 ASCII tetrahedral mesh ({e})") from None
+    return nodes[:, 1:4], np.asarray(tets, np.int64).reshape(-1, 4)
