@@ -1,0 +1,81 @@
+#!/usr/bin/env python
+"""Compare this package's tetrahedral meshes with kaolin's tet outputs.
+
+For every fixture in tests/data/kaolin (kaolin_seed*), both tet meshes of the
+same field (inference mode, kaolin's `tet_infer` and ours with the fixture's
+weights and deformation; and plain, ours only) are measured: share of
+negatively oriented tets, total signed and absolute volume against the volume
+the surface encloses, boundary triangles against surface triangles, and the
+longest tet edge in cells. Writes a section of docs/benchmarks.md.
+"""
+
+import glob
+import os
+import sys
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "tests"))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+
+def measure(v, T, surf_v, surf_f, cell):
+    from helpers import signed_volume
+
+    a, b, c, d = (v[T[:, i]].astype(np.float64) for i in range(4))
+    vol = np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6
+    faces = np.concatenate([T[:, [0, 2, 1]], T[:, [0, 1, 3]], T[:, [0, 3, 2]], T[:, [1, 2, 3]]])
+    _, inv, cnt = np.unique(np.sort(faces, 1), axis=0, return_inverse=True, return_counts=True)
+    n_bnd = int(np.sum(cnt == 1))
+    edges = np.concatenate([T[:, [i, j]] for i in range(4) for j in range(i + 1, 4)])
+    elen = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1).max() / cell
+    sv = signed_volume(surf_v, surf_f)
+    return dict(tets=len(T), neg=float(np.mean(vol < 0)), zero=int(np.sum(np.abs(vol) < 1e-12)),
+                vol=vol.sum() / sv, absvol=np.abs(vol).sum() / sv, bnd=n_bnd / len(surf_f), edge=elen)
+
+
+def main():
+    import mi_flexicubes as mf
+
+    mf.select_variant("llvm_ad_rgb")
+    from _bench_doc import write_section
+
+    rows = []
+    for path in sorted(glob.glob(os.path.join(ROOT, "tests", "data", "kaolin", "kaolin_seed*.npz"))):
+        d = np.load(path)
+        R = int(d["res"])
+        if len(d["tet_infer_faces"]) == 0:
+            continue
+        fc = mf.FlexiCubes(R, bbox=((-0.5,) * 3, (0.5,) * 3))
+        a = mf.from_kaolin_layout(R, sdf=d["sdf"], alpha=d["alpha"], beta=d["beta"], gamma=d["gamma"],
+                                  deform=d["deform"])
+        ours = fc.extract(a["sdf"], alpha=a["alpha"], beta=a["beta"], gamma=a["gamma"], deform=a["deform"],
+                          tetmesh=True)
+        sv, sf = ours.surface.numpy()
+        name = os.path.basename(path)[:-4].replace("kaolin_seed0_", "")
+        k = measure(d["tet_infer_vertices"], d["tet_infer_faces"], d["weighted_infer_vertices"],
+                    d["weighted_infer_faces"], 1.0 / R)
+        o = measure(*ours.numpy(), sv, sf, 1.0 / R)
+        plain = fc.extract(a["sdf"], tetmesh=True)
+        p = measure(*plain.numpy(), *plain.surface.numpy(), 1.0 / R)
+        for who, m in (("kaolin tet_infer", k), ("ours, same weights", o), ("ours, plain", p)):
+            rows.append(f"| {name} | {who} | {m['tets']} | {100 * m['neg']:.1f} | {m['zero']} | {m['vol']:.4f} | "
+                        f"{m['absvol']:.4f} | {m['bnd']:.2f} | {m['edge']:.2f} |")
+    text = "\n".join([
+        "## Tetrahedral meshes against kaolin's",
+        "",
+        "Written by `scripts/compare_kaolin_tets.py` on the kaolin fixtures (inference mode). Volumes are relative "
+        "to the volume the surface encloses; boundary = boundary triangles of the tet mesh / surface triangles "
+        "(1.00: bounded by exactly the surface). See `docs/tetmesh.md`.",
+        "",
+        "| field | mesh | tets | negative % | zero-volume | volume | abs. volume | boundary / surface | longest edge (cells) |",
+        "|---|---|---|---|---|---|---|---|---|",
+        *rows,
+    ])
+    write_section("tets", text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
