@@ -18,6 +18,10 @@ reference, each sampled with ``n_points`` surface points (100k by default).
 * **SA<10**: percentage of A's triangles with a smallest angle below 10 degrees.
 * non-manifold edges (in more than two triangles), non-manifold vertices
   (whose triangles form more than one fan), boundary edges.
+* self-intersections: mesh edges that pierce a triangle not sharing a vertex
+  with them (Mitsuba ray casts along the middle 98 % of each edge; a piercing
+  hidden behind another triangle on the same ray, or within 1 % of an edge's
+  end, is missed, so this is a lower bound).
 """
 
 from __future__ import annotations
@@ -65,17 +69,22 @@ def triangle_min_angles(v, f):
     return out
 
 
+def _merge_by_position(v, f):
+    """Vertices merged by position (9 decimals); degenerate faces dropped."""
+    v = np.asarray(v, np.float64)
+    f = np.asarray(f, np.int64)
+    uniq, inv = np.unique(np.round(v, 9), axis=0, return_inverse=True)
+    f = inv.reshape(-1)[f]
+    return uniq, f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+
+
 def manifold_defects(v, f) -> dict:
     """Counts of non-manifold edges and vertices and of boundary edges
     (vertices merged by position first)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    v = np.asarray(v, np.float64)
-    f = np.asarray(f, np.int64)
-    _, inv = np.unique(np.round(v, 9), axis=0, return_inverse=True)
-    f = inv.reshape(-1)[f]
-    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+    v, f = _merge_by_position(v, f)
     nf = len(f)
     if nf == 0:
         return dict(non_manifold_edges=0, non_manifold_vertices=0, boundary_edges=0)
@@ -109,6 +118,37 @@ def manifold_defects(v, f) -> dict:
                 boundary_edges=int(np.sum(counts == 1)))
 
 
+def self_intersecting_edges(v, f) -> int:
+    """Number of edges that pierce a non-adjacent triangle (a lower bound)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from .render import mesh_shape
+
+    v, f = _merge_by_position(v, f)
+    if len(f) == 0:
+        return 0
+    e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
+    scene = mi.load_dict({"type": "scene", "mesh": mesh_shape(v, f)})
+    p0, p1 = v[e[:, 0]], v[e[:, 1]]
+    d = p1 - p0
+    length = np.linalg.norm(d, axis=1)
+    ok = length > 1e-12
+    d = d / np.maximum(length, 1e-12)[:, None]
+    # the first and last 1 % of each edge are skipped: a ray grazing the
+    # triangles around an end vertex is rounding, not an intersection
+    eps = 0.01 * length
+    o = p0 + eps[:, None] * d
+    ray = mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32)))
+    ray.maxt = mi.Float((length - 2 * eps).astype(np.float32))
+    si = scene.ray_intersect(ray)
+    hit = si.is_valid().numpy() & ok
+    prim = si.prim_index.numpy()
+    tri = f[np.where(hit, prim, 0)]
+    shares = np.any((tri == e[:, :1]) | (tri == e[:, 1:]), axis=1)
+    return int(np.sum(hit & ~shares))
+
+
 def mesh_metrics(v, f, v_ref, f_ref, n_points: int = 100_000, tau: float = 0.003,
                  tau_edge: float = 0.005, seed: int = 0) -> dict:
     """All metrics of the module docstring for reconstruction (v, f) against (v_ref, f_ref)."""
@@ -131,5 +171,5 @@ def mesh_metrics(v, f, v_ref, f_ref, n_points: int = 100_000, tau: float = 0.003
     out["sa_lt_10deg_pct"] = float(100 * np.mean(triangle_min_angles(v, f) < 10.0))
     out.update(manifold_defects(v, f))
     out.update(edge_points_reconstruction=int(ea.sum()), edge_points_reference=int(eb.sum()),
-               faces=int(len(f)), self_intersections=None)
+               faces=int(len(f)), self_intersecting_edges=self_intersecting_edges(v, f))
     return out
