@@ -104,6 +104,47 @@ def quality(mesh, iters, w_sdf):
     return rep
 
 
+def _mesh_list(names):
+    if names:
+        return names
+    if os.path.isdir(SHARED):
+        return sorted(os.path.splitext(f)[0] for f in os.listdir(SHARED) if f.endswith(".obj"))
+    print(f"{SHARED} not found: using the bundled spot.obj only")
+    return ["spot"]
+
+
+def _mesh_path(name):
+    path = os.path.join(SHARED, name + ".obj")
+    return path if os.path.isfile(path) else os.path.join(BUNDLED, name + ".obj")
+
+
+def calibration(names, write_section):
+    """Each normalised reference against itself with independent samples."""
+    from mi_flexicubes.fit import load_reference_mesh
+    from mi_flexicubes.metrics import mesh_metrics
+
+    rows = []
+    for name in _mesh_list(names):
+        v, f, _, _ = load_reference_mesh(_mesh_path(name))
+        m = mesh_metrics(v, f, v, f)
+        print(name, json.dumps(m), flush=True)
+        fmt = lambda x, p: "-" if x is None else f"{x:.{p}}"  # noqa: E731
+        rows.append(f"| {name} | {fmt(m['cd'], '3g')} | {fmt(m['f1'], '2f')} | {fmt(m['ecd'], '3g')} | "
+                    f"{fmt(m['ef1'], '2f')} | {m['in_gt_5deg_pct']:.1f} | {m['sa_lt_10deg_pct']:.2f} | "
+                    f"{m['self_intersecting_edges']} |")
+    write_section("fit-calibration", "\n".join([
+        "## Metric floor: each reference against itself",
+        "",
+        "Written by `scripts/bench_fit.py --calibration`. The same normalised mesh on both sides, sampled "
+        "independently (100k points each): what the metrics report for a perfect reconstruction. F1 at 0.003 "
+        "is limited by the sampling density, far below 1 for a perfect match.",
+        "",
+        "| mesh | CD | F1 | ECD | EF1 | IN>5 % | SA<10 % | self-intersecting edges |",
+        "|---|---|---|---|---|---|---|---|",
+        *rows,
+    ]))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--iters", type=int, default=1000)
@@ -111,6 +152,8 @@ def main():
     ap.add_argument("--skip-timing", action="store_true")
     ap.add_argument("--skip-quality", action="store_true")
     ap.add_argument("--sdf-loss", nargs="*", default=None, help="meshes to also run with the SDF loss")
+    ap.add_argument("--calibration", action="store_true",
+                    help="only measure each reference against itself (the metrics' sampling floor)")
     a = ap.parse_args()
     import mi_flexicubes as mf
 
@@ -119,6 +162,9 @@ def main():
     from bench_extract import machine_info
 
     info = machine_info()
+    if a.calibration:
+        calibration(a.meshes, write_section)
+        return 0
     if not a.skip_timing:
         rows = []
         for size in (128, 256):
@@ -147,19 +193,11 @@ def main():
         ]))
     if a.skip_quality:
         return 0
-    if a.meshes:
-        meshes = a.meshes
-    elif os.path.isdir(SHARED):
-        meshes = sorted(os.path.splitext(f)[0] for f in os.listdir(SHARED) if f.endswith(".obj"))
-    else:
-        print(f"{SHARED} not found: using the bundled spot.obj only")
-        meshes = ["spot"]
+    meshes = _mesh_list(a.meshes)
     rows = []
     results = {}
     for name in meshes:
-        path = os.path.join(SHARED, name + ".obj")
-        if not os.path.isfile(path):
-            path = os.path.join(BUNDLED, name + ".obj")
+        path = _mesh_path(name)
         for w_sdf in ([0.0, 2000.0] if (a.sdf_loss is None or name in a.sdf_loss) else [0.0]):
             r = quality(path, a.iters, w_sdf)
             m = r["metrics"]

@@ -12,8 +12,8 @@ def test_identical_and_shifted_spheres():
     s = trimesh.creation.icosphere(5, radius=0.8)
     same = mesh_metrics(s.vertices, s.faces, s.vertices, s.faces, n_points=30000)
     # two independent samplings of one surface: only the sampling spacing
-    # (about 0.016 here) remains
-    assert same["cd"] < 3e-4 and same["f1"] > 0.3
+    # (about 0.016 here, above the F1 threshold of 0.003) remains
+    assert same["cd"] < 3e-4 and same["f1"] > 0.05
     delta = 0.05
     moved = mesh_metrics(s.vertices + [delta, 0, 0], s.faces, s.vertices, s.faces, n_points=30000)
     # a shifted sphere's points lie |delta cos(theta)| off: mean square delta^2 / 3 each way
