@@ -121,7 +121,7 @@ def cmd_fit(args):
     from .fit import FitConfig, RunError, fit
 
     cfg = FitConfig(**{f.name: getattr(args, f.name) for f in fields(FitConfig)
-                       if f.name != "extra" and getattr(args, f.name, None) is not None})
+                       if getattr(args, f.name, None) is not None})
     for name in ("res", "iters", "views", "image_size", "batch", "spp", "checkpoint_every"):
         if getattr(cfg, name) < 1:
             raise SystemExit(f"mi-flexicubes fit: --{name.replace('_', '-')}: expected an integer >= 1, "

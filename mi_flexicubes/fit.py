@@ -44,7 +44,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import drjit as dr
 import mitsuba as mi
@@ -81,7 +81,6 @@ class FitConfig:
     snapshot_every: int = 50
     depth: bool = True
     rig: str = ""  #: camera rig JSON ('' = scenes/rig.json)
-    extra: dict = field(default_factory=dict)
 
 
 class RunError(ValueError):
@@ -169,10 +168,7 @@ def load_image_folder(path: str, size: int | None = None):
 def render_references(vertices, faces, poses, size, fov, out_dir, spp=64):
     """Masks and depth of a reference mesh from each pose, written as EXR."""
     os.makedirs(out_dir, exist_ok=True)
-    d = R.mask_scene_dict({"type": "ply"}, poses, size, fov)
-    d["object"] = R.mesh_shape(vertices, faces)
-    d["object"].set_bsdf(mi.load_dict({"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}}))
-    scene = mi.load_dict(d)
+    scene = mi.load_dict(R.mask_scene_dict(R.mesh_shape(vertices, faces), poses, size, fov))
     masks, depths = [], []
     for i in range(len(poses)):
         m = R.render_mask(scene, i, spp=spp, seed=i).numpy()
@@ -301,8 +297,7 @@ class Reconstruction:
             self._sdf_points()
         if not cfg.depth:
             self.ref_depth = None
-        init = cfg.init
-        shape = {"type": "flexicubes", "resolution": cfg.res, "init": init, "training": True}
+        shape = {"type": "flexicubes", "resolution": cfg.res, "init": cfg.init, "training": True}
         self.scene = mi.load_dict(R.mask_scene_dict(shape, self.poses, self.size, self.fov))
         self.shape = self.scene.shapes()[0]
         self.shape.adapter.detach = True

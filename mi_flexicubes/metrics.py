@@ -120,7 +120,6 @@ def manifold_defects(v, f) -> dict:
 
 def self_intersecting_edges(v, f) -> int:
     """Number of edges that pierce a non-adjacent triangle (a lower bound)."""
-    import drjit as dr
     import mitsuba as mi
 
     from .render import mesh_shape

@@ -67,13 +67,20 @@ def sensor_dict(to_world, size: int, fov: float) -> dict:
                      "rfilter": {"type": "box"}, "sample_border": True}}
 
 
-def mask_scene_dict(shape: dict, views, size: int, fov: float, sppp: int = 1) -> dict:
-    """A scene rendering ``1 - mask`` of ``shape`` from each view (one sensor each)."""
+def mask_scene_dict(shape, views, size: int, fov: float, sppp: int = 1) -> dict:
+    """A scene rendering ``1 - mask`` of ``shape`` (a plugin dict or a loaded
+    ``mi.Mesh``) from each view (one sensor each)."""
+    black = {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}}
+    if isinstance(shape, dict):
+        obj = dict(shape, bsdf=black)
+    else:
+        shape.set_bsdf(mi.load_dict(black))
+        obj = shape
     d = {"type": "scene",
          "integrator": {"type": "prb_projective", "max_depth": 1, "sppi": 0, "sppc": 0, "sppp": int(sppp),
                         "guiding": "none"},
          "env": {"type": "constant", "radiance": {"type": "rgb", "value": 1.0}},
-         "object": dict(shape, bsdf={"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}})}
+         "object": obj}
     for i, T in enumerate(views):
         d[f"view_{i:03d}"] = sensor_dict(T, size, fov)
     return d

@@ -163,7 +163,6 @@ def extract_tets(grid, inp: dict, training: bool = False):
     qa = dr.gather(UInt32, keep["quad_axis"], q)
     lower_in = dr.gather(mi.Bool, keep["quad_lower_inside"], q)
     cube = dr.gather(UInt32, keep["surf"], qs)
-    ix = cube % rx
     t = cube // rx
     iy, iz = t % ry, t // ry
     v0 = cube + iy + (rx + ry + 1) * iz

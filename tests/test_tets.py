@@ -10,7 +10,7 @@ import pytest
 
 import mi_flexicubes as mf
 from helpers import canonical_faces, signed_volume
-from mi_flexicubes.tetmesh import read_msh, write_msh
+from mi_flexicubes.tetmesh import read_msh
 from test_manifold import _field
 
 KAOLIN = sorted(glob.glob(os.path.join(os.path.dirname(__file__), "data", "kaolin", "kaolin_seed*_smooth.npz")))
