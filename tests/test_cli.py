@@ -43,3 +43,11 @@ def test_demo_reconstructs(tmp_path, capsys):
     assert main(["demo", "--res", "24", "--iters", "100", "--image-size", "48", "--out", str(out)]) == 0
     assert "demo ok" in capsys.readouterr().out
     assert (out / "mesh.ply").exists() and (out / "metrics.json").exists()
+
+
+def test_readme_python_snippet_runs(tmp_path, monkeypatch):
+    readme = open(os.path.join(ROOT, "README.md")).read()
+    code = re.search(r"```python\n(.*?)```", readme, re.S).group(1)
+    monkeypatch.chdir(tmp_path)
+    exec(compile(code, "README.md", "exec"), {})
+    assert (tmp_path / "sphere.ply").stat().st_size > 0
