@@ -85,6 +85,10 @@ def cmd_demo(args):
     except RunError as e:
         print(f"mi-flexicubes demo: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: continue with the same command and --resume (checkpoints in {args.out})",
+              file=sys.stderr)
+        return 130
     m = report["metrics"]
     print(json.dumps({"faces": report["faces"], "mask_iou": round(report["mask_iou"], 4),
                       "chamfer": m["cd"], "f1": round(m["f1"], 3),
@@ -131,6 +135,10 @@ def cmd_fit(args):
     except RunError as e:
         print(f"mi-flexicubes fit: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: continue with the same command and --resume (checkpoints in {args.out})",
+              file=sys.stderr)
+        return 130
     summary = {k: report[k] for k in ("faces", "vertices", "mask_iou") if k in report}
     if report.get("metrics"):
         summary.update({k: report["metrics"][k] for k in ("cd", "f1", "ecd", "ef1", "sa_lt_10deg_pct",

@@ -404,7 +404,8 @@ class Reconstruction:
                 ld = dr.sum(dr.select(both, dr.square(d - ref), 0.0)) / n
                 loss_v = loss_v + cfg.w_depth * ld / len(views)
                 l_depth += float(ld[0]) / len(views)
-            dr.backward(loss_v)
+            # a view may carry no gradient (zero weights, nothing visible)
+            dr.backward(loss_v, flags=dr.ADFlag.Default | dr.ADFlag.AllowNoGrad)
             l_mask += float(lm[0]) / len(views)
         g = dr.detach(dr.grad(vb))
         i = dr.arange(mi.UInt32, result.num_vertices) * 3
@@ -455,7 +456,15 @@ class Reconstruction:
         cfg = self.cfg
         bar = Progress(cfg.iters, self.start) if progress else None
         for it in range(self.start, cfg.iters):
-            loss = self.step(it)
+            try:
+                loss = self.step(it)
+            except RuntimeError as e:
+                if "surface is empty" not in str(e):
+                    raise
+                kept = os.path.isfile(self._ckpt())
+                raise RunError(f"the surface vanished at iteration {it} (the SDF has no sign change left); "
+                               + ("the last checkpoint is kept; " if kept else "")
+                               + "try a smaller learning rate (lr_sdf) or another init") from None
             if bar:
                 bar.update(it, loss)
             if cfg.snapshot_every and it % cfg.snapshot_every == 0:

@@ -157,3 +157,13 @@ def test_cli_fit_reports_errors(tmp_path, capsys):
     assert "no such file" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["fit", SPOT, "--res", "0", "--out", str(tmp_path / "o")])
+
+
+def test_vanishing_surface_is_a_clear_error(tmp_path):
+    import drjit as dr
+    import mitsuba as mi
+
+    rec = Reconstruction(SPOT, str(tmp_path / "v"), small(iters=5))
+    rec.opt["object.sdf"] = dr.full(mi.Float, 1.0, dr.width(rec.opt["object.sdf"]))  # as after a wild step
+    with pytest.raises(RunError, match="surface vanished at iteration 0"):
+        rec.run(progress=False)
