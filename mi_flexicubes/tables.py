@@ -58,6 +58,25 @@ separates the outside corners there). ``table`` is the configuration whose
 table the cube uses (its own, or ``255 - case`` when inverted). Where a
 component touches several patches (the paper's C18 and kin) the smallest is
 taken; :data:`INSIDE_EDGE_AMBIGUOUS` flags those entries.
+
+:data:`FACE_EDGE_VERTEX` ``[table, inverted, e, w]`` refines this per cube
+face: for the face through inside edge ``e`` perpendicular to the edge's
+``w``-th other axis (0: ``u``, 1: ``v``), the patch that owns the face's
+sign-change edges (a face through an inside edge is never ambiguous, so they
+are one segment of one patch), or :data:`INSIDE_EDGE_VERTEX` where the face
+has none. A tetrahedron that lies across that face uses this vertex; where a
+cube's two faces around the edge name different patches (C18), a filler
+tetrahedron closes the wedge between them.
+
+:data:`BRIDGE_CORNERS` and :data:`BRIDGE_RING` describe, for a flagged
+configuration whose ambiguous face lies on the cube's +axis side, the
+"bridge" that two inverted neighbours share: their tables join the face's two
+inside corners across it, so the tets of the pair include the 4 around that
+diagonal, through the dual vertices of the face's 4 sign-change edges, 2 in
+this cube and 2 in the neighbour, in counter-clockwise order about the
+diagonal from ``BRIDGE_CORNERS[c][0]`` to ``[1]``. ``BRIDGE_RING[c]`` lists
+them as ``(cube, edge)``: cube 0 is this one, 1 the neighbour, ``edge`` the
+local edge in that cube.
 """
 
 from __future__ import annotations
@@ -245,3 +264,60 @@ def _inside_edge_tables():
 #: edge (-1: edge not inside, or a fully inside cube); (256, 2, 12) bool:
 #: the component touches several patches.
 INSIDE_EDGE_VERTEX, INSIDE_EDGE_AMBIGUOUS = _inside_edge_tables()
+
+
+def _face_edge_table():
+    out = np.full((256, 2, 12, 2), -1, np.int64)
+    for t in range(256):
+        for inverted in (0, 1):
+            for e in range(12):
+                base = INSIDE_EDGE_VERTEX[t, inverted, e]
+                if base < 0:
+                    continue
+                a = int(EDGE_AXIS[e])
+                ou, ov = (int(x) for x in EDGE_UV_OFFSET[e])
+                for w, (axis, side) in enumerate((((a + 1) % 3, ou), ((a + 2) % 3, ov))):
+                    edges = FACES[2 * axis + side][3]
+                    owners = {int(EDGE_VERTEX[t, e2]) for e2 in edges if EDGE_VERTEX[t, e2] >= 0}
+                    assert len(owners) <= 1, "a face through an inside edge is not ambiguous"
+                    out[t, inverted, e, w] = owners.pop() if owners else base
+    return out
+
+
+#: (256, 2, 12, 2) int: dual vertex a tet across a face uses (see the module docstring).
+FACE_EDGE_VERTEX = _face_edge_table()
+
+
+def _bridge_tables():
+    corners = np.full((256, 2), -1, np.int64)
+    ring = np.full((256, 4, 2), -1, np.int64)
+    for c in np.nonzero(AMBIGUOUS_FLAG)[0]:
+        d = AMBIGUOUS_DIRECTION[c]
+        axis = int(np.nonzero(d)[0][0])
+        if d[axis] < 0:
+            continue
+        _, _, fcorners, _ = FACES[2 * axis + 1]
+        xa, xb = [k for k in fcorners if (c >> k) & 1]
+        oa, ob = [k for k in fcorners if not (c >> k) & 1]
+
+        def edge(k0, k1):
+            return next(e for e in range(12) if {int(x) for x in EDGE_CORNERS[e]} == {k0, k1})
+
+        def neighbour(e):  # the same grid edge as an edge of the cube at +axis
+            return edge(*(int(k) ^ (1 << axis) for k in EDGE_CORNERS[e]))
+
+        n = np.zeros(3)
+        n[axis] = 0.25
+        centre = (CORNER_OFFSETS[xa] + CORNER_OFFSETS[xb]) / 2.0
+        entries = [(0, edge(xa, oa), oa, -n), (1, neighbour(edge(xa, oa)), oa, n),
+                   (1, neighbour(edge(xa, ob)), ob, n), (0, edge(xa, ob), ob, -n)]
+        proxy = [centre + 0.5 * (CORNER_OFFSETS[o] - centre) + off for _, _, o, off in entries]
+        pa, pb = CORNER_OFFSETS[xa].astype(float), CORNER_OFFSETS[xb].astype(float)
+        if np.dot(pb - pa, np.cross(proxy[0] - pa, proxy[1] - pa)) < 0:
+            entries = entries[::-1]
+        corners[c] = (xa, xb)
+        ring[c] = [(cube, e) for cube, e, _, _ in entries]
+    return corners, ring
+
+
+BRIDGE_CORNERS, BRIDGE_RING = _bridge_tables()

@@ -16,11 +16,17 @@ cubes entirely inside. Tets:
   (:data:`mi_flexicubes.tables.INSIDE_EDGE_VERTEX`; this is how cubes with
   several dual vertices pick the right one).
 
-On an undeformed grid the edges' "diamonds" and pyramids tile the inside:
-faces between neighbouring tets match because both pick their points by the
-same inside component. Where a cube's inside component touches two surface
-patches (the paper's C18 configurations), one of them is taken and the
-interior may keep small gaps or overlaps there (counted by the tests).
+A diamond tet lies across one face between two cubes, and takes each cube's
+point for that face (:data:`mi_flexicubes.tables.FACE_EDGE_VERTEX`): the patch
+owning the face's sign-change edges, which is also the vertex the pyramids on
+that face use, so all faces match. Where a cube's inside component touches two
+surface patches (the paper's C18 configurations) its two faces around an edge
+can name different patches; a filler tet ``(x_0, x_1, p_in, p_out)`` then
+closes the wedge inside the cube, and the fillers of a C18 cube close into a
+ring around the segment between its two dual vertices. Two inverted
+neighbours (C16/C19) join their ambiguous face's inside corners across it;
+the 4 tets around that diagonal (:data:`mi_flexicubes.tables.BRIDGE_RING`)
+fill the bridge.
 Every tet is positively oriented by construction (before deformation and
 weights move vertices).
 
@@ -38,15 +44,73 @@ import mitsuba as mi
 import numpy as np
 
 from . import tables
-from .extract import _gather_var, _sel3, extract_surface, grid_position
+from .extract import _gather_var, _sel3, _tables, extract_surface, grid_position
 
 _TET_TABLE: dict = {}
 
 
-def _inside_table():
+def _bridge_tables():
+    key = ("bridge", mi.variant())
+    if key not in _TET_TABLE:
+        c = tables.BRIDGE_CORNERS
+        axis = np.zeros(256, np.uint32)
+        for k in range(256):
+            if c[k, 0] >= 0:
+                axis[k] = int(np.nonzero(tables.AMBIGUOUS_DIRECTION[k])[0][0])
+        _TET_TABLE[key] = (mi.UInt32(np.maximum(c, 0).astype(np.uint32).ravel()),
+                           mi.UInt32(np.maximum(tables.BRIDGE_RING, 0).astype(np.uint32).ravel()),
+                           mi.Bool((c[:, 0] >= 0)), mi.UInt32(axis))
+    return _TET_TABLE[key]
+
+
+def _bridges(grid, keep, g_index, off_g):
+    """The 4 tets around the diagonal that two inverted neighbours join (see
+    :data:`mi_flexicubes.tables.BRIDGE_RING`), for each such pair."""
+    UInt32 = mi.UInt32
+    corners, ring, has, axis_t = _bridge_tables()
+    case_s = keep["case_s"]
+    n_s = dr.width(case_s)
+    sidx = dr.arange(UInt32, n_s)
+    lower = dr.compress(dr.gather(mi.Bool, keep["invert"], sidx) & dr.gather(mi.Bool, has, case_s))
+    if dr.width(lower) == 0:
+        return []
+    rx, ry, _ = grid.res
+    c = dr.gather(UInt32, case_s, lower)
+    cube = dr.gather(UInt32, keep["surf"], lower)
+    t = cube // rx
+    iy, iz = t % ry, t // ry
+    v0 = cube + iy + (rx + ry + 1) * iz
+    sx, sy, sz = grid.vertex_strides
+    offs = [int(o[0]) * sx + int(o[1]) * sy + int(o[2]) * sz for o in tables.CORNER_OFFSETS]
+    offset_t = mi.UInt32(np.asarray(offs, np.uint32))
+    x = [off_g + dr.gather(UInt32, g_index, v0 + dr.gather(UInt32, offset_t, dr.gather(UInt32, corners, c * 2 + k)))
+         for k in (0, 1)]
+    axis = dr.gather(UInt32, axis_t, c)
+    nb = cube + _sel3(axis, UInt32(grid.cube_strides[0]), UInt32(grid.cube_strides[1]),
+                      UInt32(grid.cube_strides[2]))
+    s_nb = dr.gather(UInt32, keep["cube_to_surf"], nb)
+    vert = _tables()["vert"]
+    pts = []
+    for j in range(4):
+        which = dr.gather(UInt32, ring, (c * 4 + j) * 2)
+        e = dr.gather(UInt32, ring, (c * 4 + j) * 2 + 1)
+        s_j = dr.select(which == 1, s_nb, lower)
+        r = dr.gather(UInt32, keep["case_r"], s_j)
+        k = (dr.gather(UInt32, vert, r) >> (2 * e)) & 3
+        pts.append(dr.gather(UInt32, keep["vbase"], s_j) + k)
+    out = []
+    for j in range(4):
+        a, b = pts[j], pts[(j + 1) % 4]
+        keep_idx = dr.compress(a != b)
+        if dr.width(keep_idx):
+            out.append(tuple(dr.gather(UInt32, y, keep_idx) for y in (x[0], x[1], a, b)))
+    return out
+
+
+def _face_table():
     key = mi.variant()
     if key not in _TET_TABLE:
-        t = np.maximum(tables.INSIDE_EDGE_VERTEX, 0).astype(np.uint32)  # (256, 2, 12)
+        t = np.maximum(tables.FACE_EDGE_VERTEX, 0).astype(np.uint32)  # (256, 2, 12, 2)
         _TET_TABLE[key] = mi.UInt32(t.ravel())
     return _TET_TABLE[key]
 
@@ -172,7 +236,7 @@ def extract_tets(grid, inp: dict, training: bool = False):
     parts = [(faces.x, faces.z, faces.y, apex_id)]
 
     # diamonds around edges with both ends inside
-    T = _inside_table()
+    T = _face_table()
     vidx = dr.arange(UInt32, grid.n_vertices)
     vx = vidx % nx
     t = vidx // nx
@@ -194,20 +258,31 @@ def extract_tets(grid, inp: dict, training: bool = False):
         su, sv = cstrides[u], cstrides[v]
         cubes = [cube0 - su - sv, cube0 - sv, cube0, cube0 - su]
         local = [3, 2, 0, 1]
-        pts = []
+        # the tet between cubes i and i+1 lies across a face perpendicular to
+        # u (i even) or v (i odd); each cube gives its point per face
+        pts = []  # pts[i][w]: point of cube i for its face perpendicular to u (w=0) / v (w=1)
         for i in range(4):
             cc = dr.gather(UInt32, case, cubes[i])
             is_full = cc == 255
+            centre = off_c + dr.gather(UInt32, c_index, cubes[i], is_full)
             s_i = dr.gather(UInt32, keep["cube_to_surf"], cubes[i], ~is_full)
             r = dr.gather(UInt32, keep["case_r"], s_i, ~is_full)
             inv = dr.gather(mi.Bool, keep["invert"], s_i, ~is_full)
-            k = dr.gather(UInt32, T, (r * 2 + dr.select(inv, 1, 0)) * 12 + (4 * a + local[i]), ~is_full)
-            dual = dr.gather(UInt32, keep["vbase"], s_i, ~is_full) + k
-            pts.append(dr.select(is_full, off_c + dr.gather(UInt32, c_index, cubes[i]), dual))
+            base = dr.gather(UInt32, keep["vbase"], s_i, ~is_full)
+            row = ((r * 2 + dr.select(inv, 1, 0)) * 12 + (4 * a + local[i])) * 2
+            pts.append([dr.select(is_full, centre, base + dr.gather(UInt32, T, row + w, ~is_full))
+                        for w in (0, 1)])
         g0 = off_g + dr.gather(UInt32, g_index, e)
         g1 = off_g + dr.gather(UInt32, g_index, e + strides[a])
         for i in range(4):
-            parts.append((g0, g1, pts[i], pts[(i + 1) % 4]))
+            w = i & 1
+            parts.append((g0, g1, pts[i][w], pts[(i + 1) % 4][w]))
+            # filler inside cube i between its entry (from cube i-1) and exit points
+            p_in, p_out = pts[i][1 - w], pts[i][w]
+            differ = dr.compress(p_in != p_out)
+            if dr.width(differ):
+                parts.append(tuple(dr.gather(UInt32, x, differ) for x in (g0, g1, p_in, p_out)))
+    parts += _bridges(grid, keep, g_index, off_g)
     tets = _concat_u4(parts)
     return dict(vertices=vertices, tets=tets, num_surface_vertices=n_surf_v), surf
 

@@ -61,18 +61,34 @@ def test_sphere_tets_positive_in_training_mode():
     assert st["extra_boundary"] == 0 and st["missing_surface"] == 0
 
 
-def test_random_fields_defect_rate():
-    """Uniform random fields reach the C18 configurations: report what remains."""
-    rates = []
-    for seed in range(4):
-        r, s = _field(10, seed, "uniform")
+@pytest.mark.parametrize("kind", ["uniform", "binary"])
+def test_random_fields_conforming_through_c16_c18_c19(kind):
+    """Uniform and binary random fields reach every configuration, the C18
+    ones (two patches around one inside component: filler tets) and inverted
+    C16/C19 pairs (the bridge across their face): still bounded by exactly the
+    surface and filling it."""
+    from mi_flexicubes import tables
+
+    c18 = inverted_pairs = 0
+    for seed in range(5):
+        r, s = _field(10, seed, kind)
         fc = mf.FlexiCubes(r)
         st = tet_stats(fc.extract(s, tetmesh=True), float(fc.grid.cell.max()))
-        assert st["missing_surface"] == 0  # every surface triangle bounds the tets
+        assert st["extra_boundary"] == 0 and st["missing_surface"] == 0
         assert st["overfull_faces"] == 0
+        assert st["volume"] == pytest.approx(st["surface_volume"], rel=1e-5)
         assert st["max_edge_cells"] < 3.0
-        rates.append(1 - st["volume"] / st["surface_volume"])
-    assert max(rates) < 0.08  # measured: 3-5 % of the volume missing
+        inside = s < 0
+        cases = np.zeros((10, 10, 10), int)
+        for c, (ox, oy, oz) in enumerate(tables.CORNER_OFFSETS):
+            cases |= inside[oz:oz + 10, oy:oy + 10, ox:ox + 10].astype(int) << c
+        c18 += int(tables.INSIDE_EDGE_AMBIGUOUS[cases, 0].any(-1).sum())
+        flagged = tables.AMBIGUOUS_FLAG[cases] & (tables.BRIDGE_CORNERS[cases, 0] >= 0)
+        for iz, iy, ix in zip(*np.nonzero(flagged)):
+            d = tables.AMBIGUOUS_DIRECTION[cases[iz, iy, ix]]
+            j = (iz + d[2], iy + d[1], ix + d[0])
+            inverted_pairs += int(all(0 <= j[k] < 10 for k in range(3)) and tables.AMBIGUOUS_FLAG[cases[j]])
+    assert c18 > 0 and inverted_pairs > 0  # the hard cases were exercised
 
 
 @pytest.mark.parametrize("path", KAOLIN, ids=os.path.basename)
