@@ -40,7 +40,15 @@ def timing(size, iters=6):
     d = tempfile.mkdtemp()
     rec = F.Reconstruction(os.path.join(BUNDLED, "spot.obj"), os.path.join(d, "run"),
                            F.FitConfig(res=64, iters=1000, views=8, image_size=size, batch=8))
-    phases = {k: [] for k in ("extraction", "scene update", "render", "backward", "total")}
+    phases = {k: [] for k in ("extraction", "scene update", "render", "backward", "total", "plain")}
+    # 1. the plain time of a step (no instrumentation)
+    for it in range(iters + 2):
+        t = time.perf_counter()
+        rec.step(it)
+        dr.sync_thread()
+        if it >= 2:
+            phases["plain"].append(time.perf_counter() - t)
+    # 2. the split, with the device synchronised between phases (slower)
     # instrument one step by hand (the same operations as Reconstruction.step)
     orig_render, orig_backward = F.R.render_mask, dr.backward
     acc = {}
@@ -75,13 +83,13 @@ def timing(size, iters=6):
 
     shape.extract = extract
     try:
-        for it in range(iters + 2):
+        for it in range(iters + 2, 2 * iters + 4):
             acc.clear()
             t = time.perf_counter()
             rec.step(it)
             dr.sync_thread()
             total = time.perf_counter() - t
-            if it >= 2:
+            if it >= iters + 4:
                 for k in ("extraction", "render", "backward"):
                     phases[k].append(acc.get(k, 0.0))
                 phases["total"].append(total)
@@ -170,26 +178,28 @@ def main():
         for size in (128, 256):
             ph = timing(size)
             print(size, ph, flush=True)
-            rows.append(f"| {size}^2 | " + " | ".join(f"{ph[k]:.3f}" for k in ("extraction", "scene update",
-                                                                                   "render", "backward", "total"))
-                        + " |")
+            rows.append(f"| {size}^2 | {ph['plain']:.3f} | " + " | ".join(
+                f"{ph[k]:.3f}" for k in ("extraction", "scene update", "render", "backward", "total")) + " |")
         write_section("fit-timing", "\n".join([
             "## Reconstruction: seconds per iteration",
             "",
             f"Written by `scripts/bench_fit.py` ({time.strftime('%Y-%m-%d')}). Machine: {info}.",
             "",
             "64^3 grid, spot.obj, all 8 views rendered per iteration (`batch 8`), `prb_projective` with "
-            "sppi = sppc = 0, spp 4, spp_grad 1, sppp 1, plus the differentiable depth pass. Median of 6 "
-            "iterations after 2 warm-up ones. `render` is the forward renders (mask and depth), `backward` the "
-            "render adjoints, the extraction's backward and nothing else; `scene update` is the rest (writing "
-            "the mesh, rebuilding the BVH, the regularisers and the Adam step).",
+            "sppi = sppc = 0, spp 4, spp_grad 1, sppp 1, guiding none, plus the differentiable depth pass. "
+            "`step` is the plain time of one iteration (median of 6 after 2 warm-up ones). The split is measured "
+            "separately with the device synchronised after every phase, which serialises work and inflates the "
+            "sum: `render` is the forward renders (mask and depth), `backward` the render adjoints and the "
+            "extraction's backward; `scene update + rest` is everything else (writing the mesh, the BVH, the "
+            "regularisers, the Adam step).",
             "",
-            "| image | extraction (s) | scene update + rest (s) | render (s) | backward (s) | total (s) |",
-            "|---|---|---|---|---|---|",
+            "| image | step (s) | extraction (s) | scene update + rest (s) | render (s) | backward (s) | "
+            "instrumented total (s) |",
+            "|---|---|---|---|---|---|---|",
             *rows,
             "",
-            "Target: <= 0.5 s per iteration at 128^2. The default `batch 4` renders half the views per "
-            "iteration, which halves render and backward.",
+            "Target: <= 0.5 s per iteration at 128^2 with 8 views: not met. The default `batch 4` renders "
+            "half the views per iteration (about 0.4-0.5 s per step).",
         ]))
     if a.skip_quality:
         return 0
