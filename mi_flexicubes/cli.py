@@ -63,6 +63,22 @@ def cmd_extract(args):
     return 0
 
 
+def _run_fit(command, reference, out, cfg, resume):
+    """Run a reconstruction; ``(report, 0)``, or ``(None, exit status)`` after
+    printing why it stopped."""
+    from .fit import RunError, fit
+
+    try:
+        return fit(reference, out, cfg, resume=resume), 0
+    except RunError as e:
+        print(f"mi-flexicubes {command}: {e}", file=sys.stderr)
+        return None, 2
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: continue with the same command and --resume (checkpoints in {out})",
+              file=sys.stderr)
+        return None, 130
+
+
 DEMO_MESH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                          "tests", "data", "meshes", "spot.obj")
 
@@ -71,7 +87,7 @@ def cmd_demo(args):
     import mi_flexicubes as mf
 
     mf.select_variant(args.variant)
-    from .fit import FitConfig, RunError, fit
+    from .fit import FitConfig
 
     if not os.path.isfile(DEMO_MESH):
         print(f"mi-flexicubes demo: the bundled mesh {DEMO_MESH} is missing", file=sys.stderr)
@@ -80,15 +96,9 @@ def cmd_demo(args):
                     checkpoint_every=50, snapshot_every=25)
     print(f"reconstructing {DEMO_MESH} at {args.res}^3 from 8 rendered views "
           f"({args.iters} iterations) into {args.out}")
-    try:
-        report = fit(DEMO_MESH, args.out, cfg, resume=args.resume)
-    except RunError as e:
-        print(f"mi-flexicubes demo: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"\ninterrupted: continue with the same command and --resume (checkpoints in {args.out})",
-              file=sys.stderr)
-        return 130
+    report, rc = _run_fit("demo", DEMO_MESH, args.out, cfg, args.resume)
+    if report is None:
+        return rc
     m = report["metrics"]
     print(json.dumps({"faces": report["faces"], "mask_iou": round(report["mask_iou"], 4),
                       "chamfer": m["cd"], "f1": round(m["f1"], 3),
@@ -122,7 +132,7 @@ def cmd_fit(args):
     mf.select_variant(args.variant)
     from dataclasses import fields
 
-    from .fit import FitConfig, RunError, fit
+    from .fit import FitConfig
 
     cfg = FitConfig(**{f.name: getattr(args, f.name) for f in fields(FitConfig)
                        if getattr(args, f.name, None) is not None})
@@ -130,15 +140,9 @@ def cmd_fit(args):
         if getattr(cfg, name) < 1:
             raise SystemExit(f"mi-flexicubes fit: --{name.replace('_', '-')}: expected an integer >= 1, "
                              f"got {getattr(cfg, name)}")
-    try:
-        report = fit(args.reference, args.out, cfg, resume=args.resume)
-    except RunError as e:
-        print(f"mi-flexicubes fit: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"\ninterrupted: continue with the same command and --resume (checkpoints in {args.out})",
-              file=sys.stderr)
-        return 130
+    report, rc = _run_fit("fit", args.reference, args.out, cfg, args.resume)
+    if report is None:
+        return rc
     summary = {k: report[k] for k in ("faces", "vertices", "mask_iou") if k in report}
     if report.get("metrics"):
         summary.update({k: report["metrics"][k] for k in ("cd", "f1", "ecd", "ef1", "sa_lt_10deg_pct",
