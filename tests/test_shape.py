@@ -78,15 +78,17 @@ def test_no_recompiles_after_warm_up_when_the_topology_changes():
     opt = mi.ad.Adam(lr=0.02)
     for k in ("sdf", "deform", "alpha", "beta", "gamma"):
         opt[f"object.{k}"] = params[f"object.{k}"]
-    params.update(opt)
-    # a random target per run, so kernels cannot come from an earlier run's disk cache
+    # a random start per run gives a sequence of mesh sizes never seen before,
+    # so a size baked into a kernel could not come from an earlier run's disk cache
     rng = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
-    target = float(rng.uniform(0.3, 0.7))
+    opt["object.sdf"] = opt["object.sdf"] + mi.Float(rng.normal(0, 0.03, dr.width(opt["object.sdf"])))
+    params.update(opt)
+    target = 0.5
     shape = scene.shapes()[0]
     counts, misses = [], []
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     try:
-        for it in range(7):
+        for it in range(8):
             dr.kernel_history()
             m = R.render_mask(scene, it % 2, params, spp=2, seed=it)
             loss = dr.mean(dr.abs(m.array - target)) + dr.sum(shape.result.l_dev) / dr.opaque(
@@ -99,5 +101,7 @@ def test_no_recompiles_after_warm_up_when_the_topology_changes():
             counts.append(shape.adapter.vertex_count)
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, False)
-    assert len(set(counts[2:])) > 1, counts  # the topology did change
-    assert misses[2:] == [0] * 5, misses
+    # three warm-up steps compile what a step needs (both sensors, the
+    # optimiser's first steps); afterwards the topology keeps changing
+    assert len(set(counts[3:])) > 1, counts
+    assert misses[3:] == [0] * 5, misses
