@@ -65,9 +65,10 @@ def test_resume_reproduces_an_uninterrupted_run(tmp_path):
         # atomics make the last bits of a gradient depend on thread timing
         # (two uninterrupted runs differ by ~4e-5); where that flips a sign
         # near the surface the local topology, and so a few entries, diverge.
-        # A lost optimiser state would move nearly every entry by ~lr.
+        # Measured: 0.1-2.3 % of the entries differ by more than 2e-4; with
+        # the optimiser state lost on resume, 17 %.
         diff = np.abs(pa[k] - pb[k])
-        assert np.mean(diff > 2e-4) < 0.02, (k, np.mean(diff > 2e-4))
+        assert np.mean(diff > 2e-4) < 0.08, (k, np.mean(diff > 2e-4))
         assert diff.max() < 0.05, (k, diff.max())
     assert not np.allclose(p_mid["p_sdf"], pb["p_sdf"])  # it did continue
 
