@@ -89,6 +89,22 @@ def _cube_coords(grid, cube):
     return ix, t % ry, t // ry
 
 
+def cube_corner0(grid, cube):
+    """``(ix, iy, iz, v0)``: the coordinates of cube ``cube`` and the index of
+    its corner 0, ``v0 = cube + iy + (rx + ry + 1) iz`` (see :mod:`.grid`)."""
+    rx, ry, _ = grid.res
+    ix, iy, iz = _cube_coords(grid, cube)
+    return ix, iy, iz, cube + iy + (rx + ry + 1) * iz
+
+
+def vertex_coords(grid, vid):
+    """``(ix, iy, iz)`` of grid vertex ``vid``."""
+    nx, ny = grid.res[0] + 1, grid.res[1] + 1
+    ix = vid % nx
+    t = vid // nx
+    return ix, t % ny, t // ny
+
+
 def _activate_weight(x, weight_scale):
     return dr.tanh(x) * weight_scale + 1.0
 
@@ -172,9 +188,7 @@ class _Corners:
     """SDF, position, weight and features at the 8 corners of one cube per lane."""
 
     def __init__(self, grid, inp, cube, surf_index, alpha_s):
-        ix, iy, iz = _cube_coords(grid, cube)
-        rx, ry, _ = grid.res
-        v0 = cube + iy + (rx + ry + 1) * iz
+        ix, iy, iz, v0 = cube_corner0(grid, cube)
         sx, sy, sz = grid.vertex_strides
         self.s, self.p, self.alpha, self.f = [], [], [], []
         for c in range(8):
@@ -252,8 +266,7 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
     # 1. Dense pass: the configuration of every cube, then the surface cubes.
     sdf_d = dr.detach(inp["sdf"])
     cube = dr.arange(UInt32, n_cubes)
-    ix, iy, iz = _cube_coords(grid, cube)
-    v0 = cube + iy + (rx + ry + 1) * iz
+    ix, iy, iz, v0 = cube_corner0(grid, cube)
     case = UInt32(0)
     for c in range(8):
         ox, oy, oz = (int(o) for o in tables.CORNER_OFFSETS[c])

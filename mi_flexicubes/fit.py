@@ -51,6 +51,7 @@ import mitsuba as mi
 import numpy as np
 
 from . import render as R
+from .extract import vertex_coords
 from .shape import PARAMS
 
 
@@ -187,10 +188,7 @@ def sign_regularizer(fc, sdf):
     g = fc.grid
     nv = g.n_vertices
     idx = dr.arange(mi.UInt32, nv)
-    nx, ny = g.res[0] + 1, g.res[1] + 1
-    ix = idx % nx
-    iy = (idx // nx) % ny
-    iz = idx // (nx * ny)
+    ix, iy, iz = vertex_coords(g, idx)
     total, count = mi.Float(0), mi.Float(0)
     a = sdf
     for axis, (coord, stride) in enumerate(zip((ix, iy, iz), g.vertex_strides)):
@@ -491,14 +489,14 @@ class Reconstruction:
     def finish(self):
         import trimesh
 
-        v, f = self.final_mesh()
+        v, f = self._set_mesh(training=False).numpy()  # the final mesh, also rendered below
+        v = v / self.scale + self.center
         tm = trimesh.Trimesh(vertices=v, faces=f, process=False)
         for name in ("mesh.ply", "mesh.obj"):
             path = os.path.join(self.out, name)
             tmp = path + ".tmp" + os.path.splitext(name)[1]
             tm.export(tmp)
             os.replace(tmp, path)
-        self._set_mesh(training=False)
         self._write_renders()
         iou = self._mask_iou()
         self._set_mesh(training=True)

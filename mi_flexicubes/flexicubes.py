@@ -28,7 +28,7 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
-from .extract import extract_surface
+from .extract import extract_surface, grid_position, vertex_coords
 from .grid import Grid
 from .inputs import as_flat, feature_channels
 from .mesh import FlexiCubesMesh
@@ -70,13 +70,8 @@ class FlexiCubes:
     def grid_vertices(self) -> mi.Point3f:
         """(Nv,) ``mi.Point3f``: undeformed grid vertex positions, x fastest."""
         if self._grid_vertices is None:
-            g = self.grid
-            idx = dr.arange(mi.UInt32, g.n_vertices)
-            nx, ny = g.res[0] + 1, g.res[1] + 1
-            ix = idx % nx
-            t = idx // nx
-            coords = [mi.Float(ix), mi.Float(t % ny), mi.Float(t // ny)]
-            p = mi.Point3f(*[float(g.bbox_min[a]) + coords[a] * float(g.cell[a]) for a in range(3)])
+            idx = dr.arange(mi.UInt32, self.grid.n_vertices)
+            p = grid_position(self.grid, None, *vertex_coords(self.grid, idx), idx)
             dr.eval(p)
             self._grid_vertices = p
         return self._grid_vertices
@@ -85,10 +80,8 @@ class FlexiCubes:
         """Grid vertex positions moved by ``deform`` (raw, any accepted layout)."""
         g = self.grid
         d = as_flat("deform", deform, g.n_vertices, 3, g.vertex_shape)
-        idx = dr.arange(mi.UInt32, g.n_vertices) * 3
-        base = self.grid_vertices
-        return mi.Point3f(*[base[a] + dr.tanh(dr.gather(mi.Float, d, idx + a)) * (0.5 * float(g.cell[a]))
-                            for a in range(3)])
+        idx = dr.arange(mi.UInt32, g.n_vertices)
+        return grid_position(g, d, *vertex_coords(g, idx), idx)
 
     def extract(self, sdf, *, alpha=None, beta=None, gamma=None, deform=None, features=None,
                 training: bool = False, grad_func=None, weight_scale: float = 0.99,

@@ -44,7 +44,7 @@ import mitsuba as mi
 import numpy as np
 
 from . import tables
-from .extract import _gather_var, _sel3, _tables, extract_surface, grid_position
+from .extract import _gather_var, _sel3, _tables, cube_corner0, extract_surface, grid_position, vertex_coords
 
 _TET_TABLE: dict = {}
 
@@ -74,12 +74,9 @@ def _bridges(grid, keep, g_index, off_g):
     lower = dr.compress(dr.gather(mi.Bool, keep["invert"], sidx) & dr.gather(mi.Bool, has, case_s))
     if dr.width(lower) == 0:
         return []
-    rx, ry, _ = grid.res
     c = dr.gather(UInt32, case_s, lower)
     cube = dr.gather(UInt32, keep["surf"], lower)
-    t = cube // rx
-    iy, iz = t % ry, t // ry
-    v0 = cube + iy + (rx + ry + 1) * iz
+    v0 = cube_corner0(grid, cube)[3]
     sx, sy, sz = grid.vertex_strides
     offs = [int(o[0]) * sx + int(o[1]) * sy + int(o[2]) * sz for o in tables.CORNER_OFFSETS]
     offset_t = mi.UInt32(np.asarray(offs, np.uint32))
@@ -186,7 +183,6 @@ def extract_tets(grid, inp: dict, training: bool = False):
         return None, surf
     UInt32 = mi.UInt32
     rx, ry, rz = grid.res
-    nx, ny = rx + 1, ry + 1
     strides = grid.vertex_strides
     cstrides = grid.cube_strides
     n_surf_v = dr.width(surf["vertices"])
@@ -196,19 +192,14 @@ def extract_tets(grid, inp: dict, training: bool = False):
     g_index = dr.prefix_sum(mi.UInt32(dr.select(inside, 1, 0)))
     g_list = dr.compress(inside)
     n_g = dr.width(g_list)
-    gx = g_list % nx
-    t = g_list // nx
-    g_pos = grid_position(grid, inp["deform"], gx, t % ny, t // ny, g_list)
+    g_pos = grid_position(grid, inp["deform"], *vertex_coords(grid, g_list), g_list)
     case = keep["case"]
     full = case == 255
     c_index = dr.prefix_sum(mi.UInt32(dr.select(full, 1, 0)))
     c_list = dr.compress(full)
     center = mi.Point3f()
     if dr.width(c_list):
-        cx = c_list % rx
-        t = c_list // rx
-        cy, cz = t % ry, t // ry
-        cv0 = c_list + cy + (rx + ry + 1) * cz
+        cx, cy, cz, cv0 = cube_corner0(grid, c_list)
         center = mi.Point3f(0)
         for c in range(8):
             ox, oy, oz = (int(o) for o in tables.CORNER_OFFSETS[c])
@@ -227,9 +218,7 @@ def extract_tets(grid, inp: dict, training: bool = False):
     qa = dr.gather(UInt32, keep["quad_axis"], q)
     lower_in = dr.gather(mi.Bool, keep["quad_lower_inside"], q)
     cube = dr.gather(UInt32, keep["surf"], qs)
-    t = cube // rx
-    iy, iz = t % ry, t // ry
-    v0 = cube + iy + (rx + ry + 1) * iz
+    v0 = cube_corner0(grid, cube)[3]
     step = _sel3(qa, UInt32(strides[0]), UInt32(strides[1]), UInt32(strides[2]))
     apex = dr.select(lower_in, v0, v0 + step)
     apex_id = off_g + dr.gather(UInt32, g_index, apex)
@@ -238,10 +227,7 @@ def extract_tets(grid, inp: dict, training: bool = False):
     # diamonds around edges with both ends inside
     T = _face_table()
     vidx = dr.arange(UInt32, grid.n_vertices)
-    vx = vidx % nx
-    t = vidx // nx
-    vy, vz = t % ny, t // ny
-    coords = (vx, vy, vz)
+    coords = vertex_coords(grid, vidx)
     res = (rx, ry, rz)
     for a in range(3):
         u, v = (a + 1) % 3, (a + 2) % 3
@@ -251,9 +237,7 @@ def extract_tets(grid, inp: dict, training: bool = False):
         e = dr.compress(both)
         if dr.width(e) == 0:
             continue
-        ex = e % nx
-        t = e // nx
-        ey, ez = t % ny, t // ny
+        ex, ey, ez = vertex_coords(grid, e)
         cube0 = ex + rx * (ey + ry * ez)  # the cube at offsets (0, 0)
         su, sv = cstrides[u], cstrides[v]
         cubes = [cube0 - su - sv, cube0 - sv, cube0, cube0 - su]
