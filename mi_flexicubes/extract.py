@@ -185,24 +185,97 @@ def grid_position(grid, deform, ix, iy, iz, vid):
 
 
 class _Corners:
-    """SDF, position, weight and features at the 8 corners of one cube per lane."""
+    """SDF, position, weight and features at the 8 corners of one cube per lane.
 
-    def __init__(self, grid, inp, cube, surf_index, alpha_s):
-        ix, iy, iz, v0 = cube_corner0(grid, cube)
-        sx, sy, sz = grid.vertex_strides
+    ``vids``: the 8 corner vertex ids (UInt32 per lane); ``pos``: their 8
+    positions; ``alpha_s``/``surf_index``: the per-surface-cube raw corner
+    weights and each lane's surface cube (or None)."""
+
+    def __init__(self, inp, vids, pos, surf_index, alpha_s):
         self.s, self.p, self.alpha, self.f = [], [], [], []
+        nf = inp["n_features"]
         for c in range(8):
-            ox, oy, oz = (int(o) for o in tables.CORNER_OFFSETS[c])
-            vid = v0 + (ox * sx + oy * sy + oz * sz)
+            vid = vids[c]
             self.s.append(dr.gather(mi.Float, inp["sdf"], vid))
-            self.p.append(grid_position(grid, inp["deform"], ix + ox, iy + oy, iz + oz, vid))
+            self.p.append(pos[c])
             if alpha_s is not None:
                 self.alpha.append(_activate_weight(
                     _gather_var(mi.Float, alpha_s, surf_index * 8 + c), inp["weight_scale"]))
             else:
                 self.alpha.append(None)
-            nf = inp["n_features"]
             self.f.append([dr.gather(mi.Float, inp["features"], vid * nf + ch) for ch in range(nf)])
+
+    @classmethod
+    def of_grid(cls, grid, inp, cube, surf_index, alpha_s):
+        """The corners of cube ``cube`` of a regular grid."""
+        ix, iy, iz, v0 = cube_corner0(grid, cube)
+        sx, sy, sz = grid.vertex_strides
+        vids, pos = [], []
+        for c in range(8):
+            ox, oy, oz = (int(o) for o in tables.CORNER_OFFSETS[c])
+            vid = v0 + (ox * sx + oy * sy + oz * sz)
+            vids.append(vid)
+            pos.append(grid_position(grid, inp["deform"], ix + ox, iy + oy, iz + oz, vid))
+        return cls(inp, vids, pos, surf_index, alpha_s)
+
+
+def dual_vertices(cor, dcase, k_of, s_of, beta_s, inp, grad_func=None, qef_reg_scale=1e-3):
+    r"""Positions, features and L_dev of dual vertices (one per lane).
+
+    Args:
+        cor: :class:`_Corners` of each lane's cube.
+        dcase: the configuration whose table the cube uses; ``k_of``: which of
+            its dual vertices the lane is; ``s_of``: its surface-cube index
+            (for ``beta_s``, the per-surface-cube raw edge weights, or None).
+
+    Returns:
+        ``(verts, feats, l_dev, owned, zcross)``: Point3f, list of C Floats,
+        Float, and per edge the ownership mask and unweighted crossing.
+    """
+    T = _tables()
+    Float = mi.Float
+    nf, ws = inp["n_features"], inp["weight_scale"]
+    vt = dr.gather(mi.UInt32, T["vert"], dcase)
+    scm = dr.gather(mi.UInt32, T["sc"], dcase)
+    wsum = Float(0)
+    psum = mi.Vector3f(0)
+    fsum = [Float(0) for _ in range(nf)]
+    count = Float(0)
+    owned, zcross = [], []
+    for e in range(12):
+        c0, c1 = (int(c) for c in tables.EDGE_CORNERS[e])
+        act = (((scm >> e) & 1) == 1) & (((vt >> (2 * e)) & 3) == k_of)
+        s0, s1 = cor.s[c0], cor.s[c1]
+        w0 = s0 if cor.alpha[c0] is None else s0 * cor.alpha[c0]
+        w1 = s1 if cor.alpha[c1] is None else s1 * cor.alpha[c1]
+        den = dr.select(act, w1 - w0, 1.0)
+        u = (cor.p[c0] * w1 - cor.p[c1] * w0) / den
+        if beta_s is not None:
+            b = _activate_weight(_gather_var(Float, beta_s, s_of * 12 + e, act), ws)
+        else:
+            b = Float(1)
+        b = dr.select(act, b, 0.0)
+        wsum += b
+        psum += b * dr.select(act, u, 0.0)
+        for ch in range(nf):
+            fu = (cor.f[c0][ch] * w1 - cor.f[c1][ch] * w0) / den
+            fsum[ch] += b * dr.select(act, fu, 0.0)
+        zden = dr.select(act, s1 - s0, 1.0)
+        z = (cor.p[c0] * s1 - cor.p[c1] * s0) / zden
+        count += dr.select(act, 1.0, 0.0)
+        owned.append(act)
+        zcross.append(z)
+    wsum = dr.select(wsum > 0, wsum, 1.0)
+    verts = psum / wsum
+    feats = [f / wsum for f in fsum]
+    if grad_func is not None:
+        from .qef import qef_vertices
+
+        verts = qef_vertices(verts, zcross, owned, grad_func, qef_reg_scale)
+    dist = [_safe_norm(z - verts) for z in zcross]
+    mean = sum(dr.select(a, d, 0.0) for a, d in zip(owned, dist)) / count
+    l_dev = sum(dr.select(a, dr.abs(d - mean), 0.0) for a, d in zip(owned, dist)) / count
+    return verts, feats, l_dev, owned, zcross
 
 
 class _Timer:
@@ -318,47 +391,8 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
     k_of = dv & 3
     dcube = dr.gather(UInt32, surf, s_of)
     dcase = dr.gather(UInt32, case_r, s_of)
-    vt = dr.gather(UInt32, T["vert"], dcase)
-    scm = dr.gather(UInt32, T["sc"], dcase)
-    cor = _Corners(grid, inp, dcube, s_of, alpha_s)
-    wsum = Float(0)
-    psum = mi.Vector3f(0)
-    fsum = [Float(0) for _ in range(nf)]
-    count = Float(0)
-    owned, zcross = [], []
-    for e in range(12):
-        c0, c1 = (int(c) for c in tables.EDGE_CORNERS[e])
-        act = (((scm >> e) & 1) == 1) & (((vt >> (2 * e)) & 3) == k_of)
-        s0, s1 = cor.s[c0], cor.s[c1]
-        w0 = s0 if cor.alpha[c0] is None else s0 * cor.alpha[c0]
-        w1 = s1 if cor.alpha[c1] is None else s1 * cor.alpha[c1]
-        den = dr.select(act, w1 - w0, 1.0)
-        u = (cor.p[c0] * w1 - cor.p[c1] * w0) / den
-        if beta_s is not None:
-            b = _activate_weight(_gather_var(Float, beta_s, s_of * 12 + e, act), ws)
-        else:
-            b = Float(1)
-        b = dr.select(act, b, 0.0)
-        wsum += b
-        psum += b * dr.select(act, u, 0.0)
-        for ch in range(nf):
-            fu = (cor.f[c0][ch] * w1 - cor.f[c1][ch] * w0) / den
-            fsum[ch] += b * dr.select(act, fu, 0.0)
-        zden = dr.select(act, s1 - s0, 1.0)
-        z = (cor.p[c0] * s1 - cor.p[c1] * s0) / zden
-        count += dr.select(act, 1.0, 0.0)
-        owned.append(act)
-        zcross.append(z)
-    wsum = dr.select(wsum > 0, wsum, 1.0)
-    verts = psum / wsum
-    feats = [f / wsum for f in fsum]
-    if grad_func is not None:
-        from .qef import qef_vertices
-
-        verts = qef_vertices(verts, zcross, owned, grad_func, qef_reg_scale)
-    dist = [_safe_norm(z - verts) for z in zcross]
-    mean = sum(dr.select(a, d, 0.0) for a, d in zip(owned, dist)) / count
-    l_dev = sum(dr.select(a, dr.abs(d - mean), 0.0) for a, d in zip(owned, dist)) / count
+    cor = _Corners.of_grid(grid, inp, dcube, s_of, alpha_s)
+    verts, feats, l_dev, _, _ = dual_vertices(cor, dcase, k_of, s_of, beta_s, inp, grad_func, qef_reg_scale)
     dr.eval(verts, l_dev, *feats)
     timer.mark("vertices")
     if keep is not None:
@@ -425,6 +459,33 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
     if keep is not None:
         keep.update(quad_surf=s2, quad_axis=a2, quad_lower_inside=lower_inside, quad_r=(r0, r1, r2, r3))
 
+    return triangulate(verts, feats, l_dev, (r0, r1, r2, r3), g_main, g_anti, tie_anti, training,
+                       n_dual, keep=keep, timer=timer)
+
+
+def _drop_degenerate(faces):
+    """Faces with three distinct vertices (a quad of the octree may repeat one)."""
+    ok = (faces.x != faces.y) & (faces.y != faces.z) & (faces.z != faces.x)
+    keep = dr.compress(ok)
+    return mi.Vector3u(*[dr.gather(mi.UInt32, c, keep) for c in (faces.x, faces.y, faces.z)])
+
+
+def triangulate(verts, feats, l_dev, R4, g_main, g_anti, tie_anti, training, n_dual, *,
+                keep=None, timer=None, drop_degenerate=False):
+    r"""Triangles of quads ``R4 = (r0, r1, r2, r3)`` (dual vertex ids, counter-clockwise).
+
+    Inference: two triangles along the diagonal r0-r2 where ``g_main >
+    g_anti`` (ties: r1-r3 where ``tie_anti``); training: the midpoint
+    :math:`c = (g_{main} (v_0 + v_2)/2 + g_{anti} (v_1 + v_3)/2) / (g_{main} + g_{anti})`
+    appended after the ``n_dual`` dual vertices, and 4 triangles around it.
+    ``drop_degenerate`` removes triangles with a repeated vertex.
+    """
+    UInt32, Float = mi.UInt32, mi.Float
+    timer = timer if timer is not None else _Timer(None)
+    nf = len(feats)
+    r0, r1, r2, r3 = R4
+    n_quads = dr.width(r0)
+    finish = _drop_degenerate if drop_degenerate else (lambda f: f)
     if not training:
         use_main = (dr.detach(g_main) > dr.detach(g_anti)) | (
             (dr.detach(g_main) == dr.detach(g_anti)) & ~tie_anti)
@@ -440,7 +501,7 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
         f0 = dr.select(second, dr.select(m, R[0], R[1]), R[0])
         f1 = dr.select(second, R[2], R[1])
         f2 = dr.select(second, R[3], dr.select(m, R[2], R[3]))
-        faces = mi.Vector3u(f0, f1, f2)
+        faces = finish(mi.Vector3u(f0, f1, f2))
         timer.mark("quads", faces)
         return dict(vertices=verts, faces=faces, l_dev=l_dev, features=feats, n_dual=n_dual)
 
@@ -469,6 +530,6 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
     R = [dr.gather(UInt32, r, q) for r in (r0, r1, r2, r3)]
     a_ = dr.select(j == 0, R[0], dr.select(j == 1, R[1], dr.select(j == 2, R[2], R[3])))
     b_ = dr.select(j == 0, R[1], dr.select(j == 1, R[2], dr.select(j == 2, R[3], R[0])))
-    faces = mi.Vector3u(a_, b_, nd + q)
+    faces = finish(mi.Vector3u(a_, b_, nd + q))
     timer.mark("quads", faces, vertices)
     return dict(vertices=vertices, faces=faces, l_dev=l_dev, features=features, n_dual=n_dual)
