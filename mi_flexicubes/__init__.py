@@ -16,6 +16,7 @@ _prepare_llvm_path()
 from .flexicubes import FlexiCubes  # noqa: E402
 from .kaolin_layout import from_kaolin_layout, to_kaolin_layout  # noqa: E402
 from .mesh import FlexiCubesMesh  # noqa: E402
+from .octree import Octree  # noqa: E402
 from .variant import check_llvm, select_variant  # noqa: E402
 
 import mitsuba as _mi  # noqa: E402
@@ -25,6 +26,6 @@ if _mi.variant() is not None:
 
     _register()
 
-__all__ = ["FlexiCubes", "FlexiCubesMesh", "from_kaolin_layout", "to_kaolin_layout",
+__all__ = ["FlexiCubes", "FlexiCubesMesh", "Octree", "from_kaolin_layout", "to_kaolin_layout",
            "select_variant", "check_llvm"]
 __version__ = "0.1.0"

@@ -21,8 +21,11 @@ import mitsuba as mi
 import numpy as np
 
 
-def _shapes(n: int, ch: int, grid_shape: tuple) -> list[tuple]:
-    shapes = [(n * ch,), (n, ch), tuple(grid_shape) + (ch,)]
+def _shapes(n: int, ch: int, grid_shape: tuple | None) -> list[tuple]:
+    shapes = [(n * ch,), (n, ch)]
+    if grid_shape is None:  # items without a grid layout (octree vertices and leaves)
+        return shapes if ch > 1 else shapes + [(n,)]
+    shapes.append(tuple(grid_shape) + (ch,))
     if ch == 1:
         shapes.append(tuple(grid_shape))
     return shapes

@@ -78,13 +78,16 @@ def _merge_by_position(v, f):
     return uniq, f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
 
 
-def manifold_defects(v, f) -> dict:
+def manifold_defects(v, f, merge: bool = True) -> dict:
     """Counts of non-manifold edges and vertices and of boundary edges
-    (vertices merged by position first)."""
+    (vertices merged by position first, unless ``merge`` is False: then the
+    mesh's own vertex indices are the topology)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    v, f = _merge_by_position(v, f)
+    if merge:
+        v, f = _merge_by_position(v, f)
+    f = np.asarray(f, np.int64)
     nf = len(f)
     if nf == 0:
         return dict(non_manifold_edges=0, non_manifold_vertices=0, boundary_edges=0)
