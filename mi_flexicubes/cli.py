@@ -136,6 +136,7 @@ def cmd_fit(args):
 
     cfg = FitConfig(**{f.name: getattr(args, f.name) for f in fields(FitConfig)
                        if getattr(args, f.name, None) is not None})
+    cfg.refine_at = tuple(cfg.refine_at)
     for name in ("res", "iters", "views", "image_size", "batch", "spp", "checkpoint_every"):
         if getattr(cfg, name) < 1:
             raise SystemExit(f"mi-flexicubes fit: --{name.replace('_', '-')}: expected an integer >= 1, "
@@ -184,6 +185,11 @@ def main(argv=None):
                     help="weight of the SDF loss against a closed reference mesh (paper: 2000; default off)")
     fp.add_argument("--no-depth", dest="depth", action="store_false", default=None)
     fp.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=None)
+    fp.add_argument("--refine-at", dest="refine_at", type=int, nargs="+", default=None,
+                    help="iterations at which to refine the grid adaptively (an octree): the surface cells "
+                         "with the largest running image-loss gradient are split")
+    fp.add_argument("--refine-fraction", dest="refine_fraction", type=float, default=None,
+                    help="share of the surface cells split at each refinement (default 0.3)")
     fp.add_argument("--out", required=True)
     fp.add_argument("--resume", action="store_true", help="continue the run saved in --out")
     args = p.parse_args(argv)

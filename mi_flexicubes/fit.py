@@ -82,6 +82,12 @@ class FitConfig:
     snapshot_every: int = 50
     depth: bool = True
     rig: str = ""  #: camera rig JSON ('' = scenes/rig.json)
+    #: iterations at which the grid is refined adaptively (an octree, see
+    #: :mod:`mi_flexicubes.octree`): the surface cells with the largest running
+    #: image-loss gradient are split
+    refine_at: tuple = ()
+    refine_fraction: float = 0.3  #: share of the surface cells split each time
+    refine_window: int = 20  #: iterations of image-loss gradient averaged before each refinement
 
 
 class RunError(ValueError):
@@ -183,8 +189,16 @@ def render_references(vertices, faces, poses, size, fov, out_dir, spp=64):
 
 # -- losses -------------------------------------------------------------------
 
-def sign_regularizer(fc, sdf):
-    """Mean BCE over grid edges whose ends differ in sign (see module docstring)."""
+def sign_regularizer(fc, sdf, octree=None):
+    """Mean BCE over grid edges whose ends differ in sign (see module docstring);
+    over the octree's minimal edges (constrained SDF) where ``octree`` is given."""
+    if octree is not None:
+        s, _ = octree.constrained(sdf)
+        ea, eb = octree.edges
+        a, b = dr.gather(mi.Float, s, ea), dr.gather(mi.Float, s, eb)
+        change = (a < 0) != (b < 0)
+        bce = _bce_logits(a, dr.select(b > 0, 1.0, 0.0)) + _bce_logits(b, dr.select(a > 0, 1.0, 0.0))
+        return dr.sum(dr.select(change, bce, 0.0)) / dr.maximum(dr.sum(dr.select(change, 1.0, 0.0)), 1.0)
     g = fc.grid
     nv = g.n_vertices
     idx = dr.arange(mi.UInt32, nv)
@@ -300,12 +314,13 @@ class Reconstruction:
         self.shape = self.scene.shapes()[0]
         self.shape.adapter.detach = True
         self.shape.extract()
-        self.params = mi.traverse(self.scene)
         self.keys = [f"object.{k}" for k in PARAMS]
-        self.opt = mi.ad.Adam(lr=cfg.lr_weights)
-        for k in self.keys:
-            self.opt[k] = self.params[k]
-        self.opt.set_learning_rate({"object.sdf": cfg.lr_sdf, "object.deform": cfg.lr_deform})
+        self._new_optimizer()
+        self.err_acc = None
+        if any(int(r) < 1 or int(r) >= cfg.iters for r in cfg.refine_at):
+            raise RunError(f"refine_at: expected iterations in [1, {cfg.iters}), got {list(cfg.refine_at)}")
+        if not 0.0 < cfg.refine_fraction <= 1.0:
+            raise RunError(f"refine_fraction: expected a number in (0, 1], got {cfg.refine_fraction}")
         self.ref_mask_t = [mi.Float(m.ravel()) for m in self.ref_mask]
         self.ref_depth_t = None if self.ref_depth is None else [mi.Float(d.ravel()) for d in self.ref_depth]
         self.start, self.history, self.snapshots = 0, [], []
@@ -319,7 +334,8 @@ class Reconstruction:
         cfg.pop("iters")
         ref = os.path.abspath(self.reference)
         ident = _sha(ref) if os.path.isfile(ref) else ref
-        return {"reference": ref, "reference_id": ident, "config": cfg}
+        # through JSON, as run.json stores it (tuples become lists)
+        return json.loads(json.dumps({"reference": ref, "reference_id": ident, "config": cfg}))
 
     def _check_out(self, resume):
         run = os.path.join(self.out, "run.json")
@@ -355,6 +371,11 @@ class Reconstruction:
             arrays[f"t_{name}"] = np.asarray(t.numpy())
             arrays[f"m_{name}"] = np.asarray(m.numpy())
             arrays[f"v_{name}"] = np.asarray(v.numpy())
+        tree = self.shape.octree
+        if tree is not None:
+            arrays.update(octree_levels=tree.levels, octree_coords=tree.coords)
+        if self.err_acc is not None:
+            arrays["err_acc"] = self.err_acc
         if self.snapshots:
             arrays["snapshots"] = np.stack([s for _, s in self.snapshots])
             arrays["snapshot_iters"] = np.asarray([i for i, _ in self.snapshots])
@@ -365,6 +386,15 @@ class Reconstruction:
             ck = np.load(self._ckpt())
         except Exception as e:  # a truncated or foreign file
             raise RunError(f"resume: cannot read {self._ckpt()}: {e}") from None
+        if "octree_levels" in ck:
+            from .octree import Octree
+
+            old = self.shape.cells()
+            tree = Octree(old.root_res, old.bbox, ck["octree_levels"], ck["octree_coords"])
+            self.shape.set_octree(tree, ck["p_sdf"])
+            self._new_optimizer()
+        if "err_acc" in ck:
+            self.err_acc = np.asarray(ck["err_acc"])
         for k in self.keys:
             name = k.split(".", 1)[1]
             p = mi.Float(ck[f"p_{name}"])
@@ -410,26 +440,81 @@ class Reconstruction:
         g_v = mi.Vector3f(*[dr.gather(mi.Float, g, i + a) for a in range(3)])
         surrogate = dr.sum(dr.dot(mi.Vector3f(result.vertices), g_v))
         sdf = self.opt["object.sdf"]
+        octree = self.shape.octree
         # per-iteration scalars and sizes enter kernels as opaque values, or
         # every iteration would compile new kernels
         w_sign = dr.opaque(mi.Float, cfg.w_sign_start - (cfg.w_sign_start - cfg.w_sign_end)
                            * min(1.0, 4.0 * it / max(cfg.iters, 1)))
         l_dev = dr.sum(result.l_dev) / dr.opaque(mi.Float, max(dr.width(result.l_dev), 1))
-        l_sign = sign_regularizer(self.shape.fc, sdf)
+        l_sign = sign_regularizer(self.shape.fc, sdf, octree)
         l_w = sum(dr.mean(dr.square(self.opt[f"object.{k}"])) for k in ("alpha", "beta", "gamma"))
         reg = cfg.w_dev * l_dev + w_sign * l_sign + cfg.w_weights * l_w
         l_sdf = 0.0
         if cfg.w_sdf > 0:
             pick = rng.choice(len(self.sdf_pts), size=min(20000, len(self.sdf_pts)), replace=False)
-            p = mi.Point3f(*self.sdf_pts[pick].T.astype(np.float32))
-            ls = dr.mean(dr.square(trilinear(self.shape.fc, sdf, p) - mi.Float(self.sdf_vals[pick])))
+            if octree is None:
+                p = mi.Point3f(*self.sdf_pts[pick].T.astype(np.float32))
+                pred = trilinear(self.shape.fc, sdf, p)
+            else:
+                pred = self._octree_trilinear(octree, sdf, pick)
+            ls = dr.mean(dr.square(pred - mi.Float(self.sdf_vals[pick])))
             reg = reg + cfg.w_sdf * ls
             l_sdf = float(ls[0])
-        dr.backward(surrogate + reg)
+        if self._tracking(it):
+            # the image loss's gradient at the SDF, averaged for the next refinement
+            dr.backward(surrogate, flags=dr.ADFlag.ClearInterior | dr.ADFlag.AllowNoGrad)
+            g_sdf = np.abs(np.asarray(dr.grad(sdf).numpy()))
+            self.err_acc = g_sdf if self.err_acc is None or len(self.err_acc) != len(g_sdf) else self.err_acc + g_sdf
+            dr.backward(reg)
+        else:
+            dr.backward(surrogate + reg)
         self.opt.step()
         total = l_mask * cfg.w_mask + l_depth * cfg.w_depth + float(reg[0])
         self.history.append([it, total, l_mask, l_depth, float(l_dev[0]), float(l_sign[0]), l_sdf])
         return total
+
+    # ---- adaptive refinement
+    def _tracking(self, it):
+        """Whether iteration ``it`` lies in the window before a refinement."""
+        return any(0 <= r - it <= self.cfg.refine_window for r in self.cfg.refine_at)
+
+    def refine(self):
+        """Split the surface cells with the largest accumulated image-loss
+        gradient (``refine_fraction`` of them), carry the parameters over and
+        restart Adam on the new parameters (its moments do not transfer)."""
+        cfg = self.cfg
+        tree = self.shape.cells()
+        corners = tree.topology["leaf_corners"]
+        s, _ = tree.constrained(self.shape.sdf)
+        inside = np.asarray(s.numpy())[corners] < 0
+        surface = np.nonzero(inside.any(1) & ~inside.all(1))[0]
+        err = self.err_acc if self.err_acc is not None and len(self.err_acc) == tree.n_vertices \
+            else np.zeros(tree.n_vertices)
+        score = err[corners[surface]].max(1)
+        k = int(np.ceil(cfg.refine_fraction * len(surface)))
+        mask = np.zeros(tree.n_leaves, bool)
+        mask[surface[np.argsort(-score, kind="stable")[:k]]] = True
+        self.shape.refine(mask)
+        self._new_optimizer()
+        self.err_acc = None
+        self._tri_cache = None
+
+    def _new_optimizer(self):
+        cfg = self.cfg
+        self.params = mi.traverse(self.scene)
+        self.opt = mi.ad.Adam(lr=cfg.lr_weights)
+        for k in self.keys:
+            self.opt[k] = self.params[k]
+        self.opt.set_learning_rate({"object.sdf": cfg.lr_sdf, "object.deform": cfg.lr_deform})
+
+    def _octree_trilinear(self, octree, sdf, pick):
+        if getattr(self, "_tri_cache", None) is None or self._tri_cache[0] is not octree:
+            self._tri_cache = (octree, *octree.trilinear_weights(self.sdf_pts))
+        _, corners, weights = self._tri_cache
+        s, _ = octree.constrained(sdf)
+        idx = mi.UInt32(pick.astype(np.uint32))
+        return sum((dr.gather(mi.Float, w, idx) * dr.gather(mi.Float, s, dr.gather(mi.UInt32, c, idx))
+                    for c, w in zip(corners, weights)), mi.Float(0))
 
     def _sdf_points(self):
         from .mesh_sdf import signed_distance
@@ -454,6 +539,8 @@ class Reconstruction:
         cfg = self.cfg
         bar = Progress(cfg.iters, self.start) if progress else None
         for it in range(self.start, cfg.iters):
+            if it in cfg.refine_at:
+                self.refine()
             try:
                 loss = self.step(it)
             except RuntimeError as e:

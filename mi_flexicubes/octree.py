@@ -252,6 +252,45 @@ class Octree:
         leaf_sizes (L, 3)) -> (L,) bool`` holds."""
         return self.refine(np.asarray(predicate(self.leaf_min, self.leaf_sizes), bool), balance)
 
+    def refine_by_sdf(self, fn, tol: float = 0.02, max_level: int | None = None, balance: bool = True):
+        """Refine leaves near the surface of ``fn`` that the leaf cannot represent.
+
+        A leaf is split when the surface passes near it (``|fn|`` below the
+        leaf's diagonal at one of its 27 half-lattice points) and the trilinear
+        interpolation of its corner values misses ``fn`` at those points by
+        more than ``tol`` times the leaf's side: curved or detailed regions.
+
+        Args:
+            fn: callable on an (n, 3) numpy array of points, returning (n,) SDF values.
+            tol: relative error threshold (> 0).
+            max_level: leaves at this level are not split (None: no limit).
+
+        Returns:
+            ``(octree, parent)`` as :meth:`refine`.
+        """
+        if not isinstance(tol, (int, float)) or not tol > 0:
+            raise ValueError(f"tol: expected a number > 0, got {tol!r}")
+        t = np.array([[x, y, z] for z in (0, .5, 1) for y in (0, .5, 1) for x in (0, .5, 1)])
+        lo, size = self.leaf_min, self.leaf_sizes
+        cand = np.ones(self.n_leaves, bool) if max_level is None else self.levels < max_level
+        # near the surface by the corner values first (cheap), then all 27 points
+        corner = np.asarray(fn(self.vertices), np.float64)[self.topology["leaf_corners"]]
+        diag = np.linalg.norm(size, axis=1)
+        cand &= np.min(np.abs(corner), axis=1) < 1.5 * diag
+        ids = np.nonzero(cand)[0]
+        pts = lo[ids, None, :] + t[None] * size[ids, None, :]
+        vals = np.asarray(fn(pts.reshape(-1, 3)), np.float64).reshape(len(ids), 27)
+        pred = np.zeros_like(vals)
+        for c in range(8):
+            o = tables.CORNER_OFFSETS[c]
+            w = np.prod(np.where(o[None] == 1, t, 1.0 - t), axis=1)
+            pred += w[None] * corner[ids, c][:, None]
+        near = np.min(np.abs(vals), axis=1) < diag[ids]
+        err = np.max(np.abs(vals - pred), axis=1) / size[ids].min(axis=1)
+        mask = np.zeros(self.n_leaves, bool)
+        mask[ids[near & (err > tol)]] = True
+        return self.refine(mask, balance)
+
     def _split(self, mask):
         keep = np.nonzero(~mask)[0]
         split = np.nonzero(mask)[0]
@@ -401,35 +440,69 @@ class Octree:
         """``fn`` (callable on an (Nv, 3) numpy array) at the vertices, as mi.Float."""
         return mi.Float(np.asarray(fn(self.vertices), np.float32).ravel())
 
-    def transfer(self, old: "Octree", parent, sdf, alpha=None, beta=None, gamma=None):
+    def transfer(self, old: "Octree", parent, sdf, alpha=None, beta=None, gamma=None, deform=None):
         """Carry fields of ``old`` onto this octree after ``old.refine``.
 
-        The SDF of each vertex is ``old``'s trilinear interpolation (with its
-        hanging constraints) in the old leaf that contains it; children take
-        their parent's raw weights. Returns ``dict(sdf, alpha, beta, gamma)``
-        of mi.Float (None where not given)."""
-        s_old, _ = old.constrained(mi.Float(sdf))
-        s_old = np.asarray(s_old.numpy(), np.float64)
-        x = self.vertices
-        lo, size = old.leaf_min, old.leaf_sizes
-        # the old leaf containing each new vertex: locate through a new leaf that has it
-        t = self.topology
-        first_leaf = np.full(self.n_vertices, -1, np.int64)
-        first_leaf[t["leaf_corners"].ravel()] = np.repeat(np.arange(self.n_leaves), 8)
-        ol = np.asarray(parent)[first_leaf]
-        u = np.clip((x - lo[ol]) / size[ol], 0.0, 1.0)
-        corners = old.topology["leaf_corners"][ol]
-        val = np.zeros(len(x))
-        for c in range(8):
-            o = tables.CORNER_OFFSETS[c]
-            w = np.prod(np.where(o[None] == 1, u, 1.0 - u), axis=1)
-            val += w * s_old[corners[:, c]]
-        out = dict(sdf=mi.Float(val.astype(np.float32)), alpha=None, beta=None, gamma=None)
+        The SDF (and the raw deformation) of each vertex is ``old``'s
+        trilinear interpolation (with its hanging constraints) in the old
+        leaf that contains it, so the extracted surface keeps its shape;
+        children take their parent's raw weights (``parent`` from
+        :meth:`refine`). Returns ``dict(sdf, alpha, beta, gamma, deform)`` of
+        mi.Float (None where not given)."""
+        def interp(values, k):
+            vals = np.asarray(values, np.float64).reshape(old.n_vertices, k)
+            corners, weights = old.trilinear_weights(self.vertices)
+            out = np.zeros((self.n_vertices, k))
+            for c in range(8):
+                out += weights[c].numpy()[:, None] * vals[corners[c].numpy()]
+            return mi.Float(out.astype(np.float32).ravel())
+
+        s_old, p_old = old.constrained(mi.Float(sdf), None if deform is None else mi.Float(deform))
+        out = dict(sdf=interp(s_old.numpy(), 1), alpha=None, beta=None, gamma=None, deform=None)
+        if deform is not None:
+            # the displacement of the (constrained) deformed vertices, re-encoded
+            # for the new vertices' cell sizes
+            disp = np.asarray(p_old.numpy()).reshape(3, -1).T - old.vertices
+            d = interp(disp.ravel(), 3).numpy().reshape(-1, 3)
+            raw = np.arctanh(np.clip(d / (0.5 * self.topology["vertex_cell"]), -0.999, 0.999))
+            out["deform"] = mi.Float(raw.astype(np.float32).ravel())
         for name, k, arr in (("alpha", 8, alpha), ("beta", 12, beta), ("gamma", 1, gamma)):
             if arr is not None:
                 a = np.asarray(mi.Float(arr).numpy()).reshape(old.n_leaves, k)
-                out[name] = mi.Float(a[parent].ravel())
+                out[name] = mi.Float(a[np.asarray(parent)].ravel())
         return out
+
+    @cached_property
+    def edges(self):
+        """``(a, b)`` mi.UInt32: the two vertices of every interior minimal
+        edge (the lattice edges the extraction tests for sign changes)."""
+        r = self.topology["rows"]
+        return mi.UInt32(r["a"].astype(np.uint32)), mi.UInt32(r["b"].astype(np.uint32))
+
+    def locate(self, points) -> np.ndarray:
+        """(n,) int: the leaf containing each point (n, 3) of the box."""
+        x = np.asarray(points, np.float64).reshape(-1, 3)
+        lmax = self.max_level
+        fres = self.root_res * (1 << lmax)
+        cell = (x - self.bbox_min[None]) / (self.root_cell / (1 << lmax))[None]
+        c = np.clip(np.floor(cell).astype(np.int64), 0, fres[None] - 1)
+        return self._cover(lmax, c)
+
+    def trilinear_weights(self, points):
+        """``(corners, weights)``: per point the 8 corner vertex ids (UInt32)
+        and trilinear weights (Float) in its leaf, for
+        ``sum_c w_c s[corner_c]`` (use the constrained SDF)."""
+        x = np.asarray(points, np.float64).reshape(-1, 3)
+        leaf = self.locate(x)
+        u = np.clip((x - self.leaf_min[leaf]) / self.leaf_sizes[leaf], 0.0, 1.0)
+        lc = self.topology["leaf_corners"][leaf]
+        corners, weights = [], []
+        for c in range(8):
+            o = tables.CORNER_OFFSETS[c]
+            w = np.prod(np.where(o[None] == 1, u, 1.0 - u), axis=1)
+            corners.append(mi.UInt32(lc[:, c].astype(np.uint32)))
+            weights.append(mi.Float(w.astype(np.float32)))
+        return corners, weights
 
     # ---- extraction
     def extract(self, sdf, *, alpha=None, beta=None, gamma=None, deform=None, training: bool = False,

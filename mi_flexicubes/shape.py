@@ -26,6 +26,11 @@ Parameters in ``mi.traverse(scene)``: ``<id>.sdf``, ``<id>.alpha``,
 :mod:`mi_flexicubes.flexicubes`), all differentiable. ``params.update()``
 re-extracts the mesh; gradients of any rendering loss flow back to them.
 
+``shape.refine(mask)`` turns the grid into an adaptive octree
+(:mod:`mi_flexicubes.octree`) with the masked cubes (leaves) split, carries
+the parameters over and re-extracts; the parameters then hold one value per
+octree vertex / leaf, so traverse the scene again and restart the optimiser.
+
 Writing into Mitsuba's mesh happens in one place, :class:`MeshAdapter`: the
 vertex buffer is padded to a capacity that only grows (in steps of 1.5x), so
 that the kernels of ``prb_projective`` are not recompiled for every new vertex
@@ -44,6 +49,7 @@ import mitsuba as mi
 import numpy as np
 
 from .flexicubes import FlexiCubes
+from .octree import Octree
 
 PARAMS = ("sdf", "alpha", "beta", "gamma", "deform")
 
@@ -166,15 +172,49 @@ def shape_class():
                 self.deform = dr.zeros(mi.Float, 3 * self.fc.n_vertices)
                 self.adapter = MeshAdapter(self, int(props.get("capacity", 0)))
                 self.result = None
+                #: the adaptive octree once refined (None: the uniform grid)
+                self.octree = None
                 self.extract()
 
             def extract(self, training: bool | None = None):
                 """Re-extract the surface from the current parameters and write it."""
                 training = self.training if training is None else training
-                self.result = self.fc.extract(self.sdf, alpha=self.alpha, beta=self.beta, gamma=self.gamma,
-                                              deform=self.deform, training=training)
+                cells = self.fc if self.octree is None else self.octree
+                self.result = cells.extract(self.sdf, alpha=self.alpha, beta=self.beta, gamma=self.gamma,
+                                            deform=self.deform, training=training)
                 self.adapter.write(self.result.vertices, self.result.faces)
                 return self.result
+
+            def cells(self):
+                """The shape's cells as an :class:`~mi_flexicubes.octree.Octree`
+                (for the uniform grid, the unrefined octree with the same numbering)."""
+                if self.octree is not None:
+                    return self.octree
+                if getattr(self, "_uniform_tree", None) is None:
+                    g = self.fc.grid
+                    self._uniform_tree = Octree.uniform(g.res, (tuple(g.bbox_min), tuple(g.bbox_max)))
+                return self._uniform_tree
+
+            def refine(self, mask):
+                """Split the leaves (cubes) where ``mask`` holds, carry the
+                parameters over (:meth:`Octree.transfer`) and re-extract. The
+                parameters change size: traverse the scene again afterwards."""
+                old = self.cells()
+                new, parent = old.refine(np.asarray(mask, bool))
+                out = new.transfer(old, parent, self.sdf, alpha=self.alpha, beta=self.beta,
+                                   gamma=self.gamma, deform=self.deform)
+                self.set_octree(new, **out)
+                return new
+
+            def set_octree(self, tree, sdf, alpha=None, beta=None, gamma=None, deform=None):
+                """Use octree ``tree`` with the given parameters (zeros where None)."""
+                self.octree = tree
+                self.sdf = mi.Float(sdf)
+                self.alpha = dr.zeros(mi.Float, 8 * tree.n_leaves) if alpha is None else mi.Float(alpha)
+                self.beta = dr.zeros(mi.Float, 12 * tree.n_leaves) if beta is None else mi.Float(beta)
+                self.gamma = dr.zeros(mi.Float, tree.n_leaves) if gamma is None else mi.Float(gamma)
+                self.deform = dr.zeros(mi.Float, 3 * tree.n_vertices) if deform is None else mi.Float(deform)
+                self.extract()
 
             def traverse(self, cb):
                 super().traverse(cb)
@@ -188,7 +228,9 @@ def shape_class():
                     super().parameters_changed(keys)
 
             def to_string(self):
-                return f"FlexiCubesShape[resolution={self.fc.resolution}, vertices={self.adapter.vertex_count}]"
+                leaves = "" if self.octree is None else f", octree leaves={self.octree.n_leaves}"
+                return (f"FlexiCubesShape[resolution={self.fc.resolution}{leaves}, "
+                        f"vertices={self.adapter.vertex_count}]")
 
         _CLASSES[v] = FlexiCubesShape
     return _CLASSES[v]

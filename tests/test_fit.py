@@ -168,3 +168,52 @@ def test_vanishing_surface_is_a_clear_error(tmp_path):
     rec.opt["object.sdf"] = dr.full(mi.Float, 1.0, dr.width(rec.opt["object.sdf"]))  # as after a wild step
     with pytest.raises(RunError, match="surface vanished at iteration 0"):
         rec.run(progress=False)
+
+
+def test_adaptive_refinement_in_the_loop_and_resume(tmp_path):
+    """Refine at iteration 10: an octree replaces the grid, the loss keeps
+    falling, the mesh stays closed, and a run stopped after the refinement
+    resumes on the same octree."""
+    from helpers import is_closed_manifold
+
+    cfg = small(iters=24, refine_at=(10,), refine_fraction=0.5, refine_window=5, checkpoint_every=4,
+                snapshot_every=0, depth=False)
+    rec = Reconstruction(SPOT, str(tmp_path / "a"), cfg)
+    n0 = rec.shape.cells().n_leaves
+    rec.run(progress=False)
+    tree = rec.shape.octree
+    assert tree is not None and tree.max_level == 1 and tree.n_leaves > n0
+    assert dr_width(rec.params["object.sdf"]) == tree.n_vertices
+    hist = np.asarray(rec.history)
+    assert hist[-4:, 2].mean() < hist[:4, 2].mean()
+    v, f = rec.final_mesh()
+    assert is_closed_manifold(f)
+    # interrupted after the refinement, resumed: the octree and the parameters
+    # come back from the checkpoint (which leaves are split may differ from
+    # run a in a few near-tied cells: the gradient sums use atomics)
+    with pytest.raises(KeyboardInterrupt):
+        fit(SPOT, str(tmp_path / "b"), cfg, stop_after=16, progress=False)
+    ck = np.load(tmp_path / "b" / "checkpoint.npz")
+    assert "octree_levels" in ck and int(ck["iteration"]) == 15
+    rec_b = Reconstruction(SPOT, str(tmp_path / "b"), cfg, resume=True)
+    tb = rec_b.shape.octree
+    assert rec_b.start == 16 and np.array_equal(tb.levels, ck["octree_levels"])
+    assert np.array_equal(tb.coords, ck["octree_coords"])
+    assert np.array_equal(rec_b.opt["object.sdf"].numpy(), ck["p_sdf"])
+    assert abs(tb.n_leaves - tree.n_leaves) < 0.02 * tree.n_leaves
+    rec_b.run(progress=False)
+    assert rec_b.shape.octree.n_leaves == tb.n_leaves  # not refined again
+    assert is_closed_manifold(rec_b.final_mesh()[1])
+
+
+def dr_width(x):
+    import drjit as dr
+
+    return dr.width(x)
+
+
+def test_refine_options_are_checked(tmp_path):
+    with pytest.raises(RunError, match="refine_at"):
+        Reconstruction(SPOT, str(tmp_path / "a"), small(refine_at=(30,)))
+    with pytest.raises(RunError, match="refine_fraction"):
+        Reconstruction(SPOT, str(tmp_path / "b"), small(refine_at=(5,), refine_fraction=0.0))

@@ -1,0 +1,162 @@
+#!/usr/bin/env python
+"""Benchmark the adaptive octree: triangles and Chamfer distance versus uniform grids.
+
+For each mesh (from ../shared/meshes where that folder exists, the bundled
+spot.obj otherwise; scaled to a longest side of 1.8 in [-1, 1]^3) the mesh's
+signed distance is sampled on
+
+* uniform grids of 32^3 and 64^3 (and 128^3 with ``--fine``),
+* octrees with a 32^3 root refined by :meth:`Octree.refine_by_sdf` (leaves
+  near the surface whose trilinear interpolation misses the SDF by more than
+  ``tol`` cells) to one and two extra levels,
+
+and extracted in inference mode (no optimisation: the SDF is exact at the
+free vertices). Reports triangles, the Chamfer distance to the reference
+(mi_flexicubes.metrics, 100k points each), manifold checks, and the median
+extraction time side by side in this run. Writes its section of
+docs/benchmarks.md.
+
+    .venv/bin/python scripts/bench_octree.py [--meshes spot bob_tri] [--tol 0.02]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+SHARED = os.path.join(os.path.dirname(ROOT), "shared", "meshes")
+BUNDLED = os.path.join(ROOT, "tests", "data", "meshes")
+
+
+def _mesh_path(name):
+    for d in (SHARED, BUNDLED):
+        p = os.path.join(d, name + ".obj")
+        if os.path.isfile(p):
+            return p
+    return None
+
+
+def _timed(fn, repeats=3):
+    import drjit as dr
+
+    ts = []
+    for _ in range(repeats + 1):
+        t = time.perf_counter()
+        out = fn()
+        dr.eval(out.vertices, out.faces)
+        dr.sync_thread()
+        ts.append(time.perf_counter() - t)
+    return out, statistics.median(ts[1:])
+
+
+def surface_cd(v, f, v_ref, f_ref, n=100_000):
+    """Two-sided mean squared point-to-surface distance: 100k points of each
+    mesh against the other's signed distance (no point-to-point floor)."""
+    import numpy as np
+
+    from mi_flexicubes import metrics
+    from mi_flexicubes.mesh_sdf import signed_distance
+
+    pa, _ = metrics._sample(v, f, n, 0)
+    pb, _ = metrics._sample(v_ref, f_ref, n, 1)
+    da = signed_distance(v_ref, f_ref, pa)
+    db = signed_distance(v, f, pb)
+    return float(np.mean(da ** 2) + np.mean(db ** 2))
+
+
+def run(names, tols, fine):
+    import numpy as np
+
+    import mi_flexicubes as mf
+
+    mf.select_variant("llvm_ad_rgb")
+    from mi_flexicubes import metrics
+    from mi_flexicubes.fit import load_reference_mesh
+    from mi_flexicubes.mesh_sdf import signed_distance
+
+    rows = []
+    for name in names:
+        path = _mesh_path(name)
+        if path is None:
+            print(f"[bench_octree] {name}: not found in {SHARED} or {BUNDLED}; skipped")
+            continue
+        ref = load_reference_mesh(path)
+        v_ref, f_ref = ref[0], ref[1]
+
+        def sdf(x):
+            return signed_distance(v_ref, f_ref, np.asarray(x, np.float64))
+
+        configs = [("uniform 32^3", 32, 0, None), ("uniform 48^3", 48, 0, None), ("uniform 64^3", 64, 0, None)]
+        if fine:
+            configs.append(("uniform 128^3", 128, 0, None))
+        configs += [(f"octree 32^3 + 1 level, tol {t}", 32, 1, t) for t in tols]
+        configs += [(f"octree 32^3 + 2 levels, tol {tols[-1]}", 32, 2, tols[-1])]
+        for label, res, levels, tol in configs:
+            tree = mf.Octree.uniform(res)
+            for _ in range(levels):
+                tree, _ = tree.refine_by_sdf(sdf, tol=tol)
+            s = tree.sample(sdf)
+            if levels == 0:
+                fc = mf.FlexiCubes(res)
+                mesh, sec = _timed(lambda: fc.extract(s))
+            else:
+                mesh, sec = _timed(lambda: tree.extract(s))
+            v, f = mesh.numpy()
+            m = metrics.mesh_metrics(v, f, v_ref, f_ref)
+            d = metrics.manifold_defects(v, f, merge=False)
+            rows.append(dict(mesh=name, config=label, leaves=tree.n_leaves, vertices=tree.n_vertices,
+                             faces=len(f), cd=m["cd"], f1=m["f1"], scd=surface_cd(v, f, v_ref, f_ref), nm=d["non_manifold_edges"] + d["non_manifold_vertices"],
+                             boundary=d["boundary_edges"], seconds=sec))
+            print(f"[bench_octree] {name:12s} {label:24s} leaves {tree.n_leaves:7d} faces {len(f):7d} "
+                  f"CD {m['cd']:.3e} surface CD {rows[-1]['scd']:.3e} F1 {m['f1']:.3f} non-manifold {rows[-1]['nm']} {sec:.3f} s", flush=True)
+    return rows
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--meshes", nargs="+", default=["spot", "bob_tri"])
+    ap.add_argument("--tol", type=float, nargs="+", default=[0.1, 0.05, 0.03])
+    ap.add_argument("--fine", action="store_true", help="also the uniform 128^3 grid")
+    ap.add_argument("--no-write", action="store_true")
+    a = ap.parse_args()
+    if not os.path.isdir(SHARED):
+        print(f"[bench_octree] {SHARED} is absent: using the bundled spot.obj only")
+    rows = run(a.meshes, a.tol, a.fine)
+    import platform
+
+    lines = [
+        "## Adaptive octree versus uniform grids (`scripts/bench_octree.py`)",
+        "",
+        f"Machine: {platform.machine()}, {os.cpu_count()} cores, llvm_ad_rgb. Each mesh scaled to a longest "
+        "side of 1.8; its signed distance (mi_flexicubes.mesh_sdf) sampled at the free vertices and extracted "
+        "in inference mode, no optimisation. Octrees: a 32^3 root refined by `Octree.refine_by_sdf` "
+        "(leaves near the surface whose trilinear interpolation misses the SDF by more than tol times "
+        "their side), 2:1 balanced. CD and F1 (threshold 0.003) as in mi_flexicubes.metrics (100k points "
+        "each, point to point: its floor, a mesh against itself, is 2.7-5.2e-5, see the calibration "
+        "section); surface CD: the same points against the other mesh's surface (point to surface, "
+        "no such floor), which is what separates the grids here; non-manifold = non-manifold edges + vertices by index; extraction time the "
+        "median of 3 after a warm-up, measured side by side in this run.",
+        "",
+        "| mesh | grid | leaves | vertices | triangles | surface CD | CD | F1 | non-manifold | boundary edges "
+        "| extract (s) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(f"| {r['mesh']} | {r['config']} | {r['leaves']} | {r['vertices']} | {r['faces']} | "
+                     f"{r['scd']:.3e} | {r['cd']:.3e} | {r['f1']:.3f} | {r['nm']} | {r['boundary']} | {r['seconds']:.3f} |")
+    lines += ["", "The paper's Figure 14 (reconstruction, other units): uniform 32^3 2.1k triangles at CD 4.3, "
+              "adaptive 64^3 4.5k at CD 2.5."]
+    if not a.no_write:
+        from _bench_doc import write_section
+
+        write_section("octree", "\n".join(lines))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
