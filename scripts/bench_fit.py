@@ -32,6 +32,32 @@ BUNDLED = os.path.join(ROOT, "tests", "data", "meshes")
 PAPER = dict(cd=4.87e-5, f1=0.70, ecd=0.71e-2, ef1=0.43, sa_lt_10deg_pct=1.97)
 
 
+def plain_steps(size, batch, iters=6, rounds=3):
+    """Median seconds per plain step (no instrumentation): ``rounds`` runs of
+    ``iters`` steps after 2 warm-up ones; returns (median, per-round medians)."""
+    import drjit as dr
+
+    from mi_flexicubes import fit as F
+
+    d = tempfile.mkdtemp()
+    rec = F.Reconstruction(os.path.join(BUNDLED, "spot.obj"), os.path.join(d, "run"),
+                           F.FitConfig(res=64, iters=1000, views=8, image_size=size, batch=batch))
+    per_round, every = [], []
+    it = 0
+    for r in range(rounds):
+        ts = []
+        for k in range(iters + (2 if r == 0 else 0)):
+            t = time.perf_counter()
+            rec.step(it)
+            dr.sync_thread()
+            if r > 0 or k >= 2:
+                ts.append(time.perf_counter() - t)
+            it += 1
+        per_round.append(statistics.median(ts))
+        every += ts
+    return statistics.median(every), per_round
+
+
 def timing(size, iters=6):
     import drjit as dr
 
@@ -40,14 +66,9 @@ def timing(size, iters=6):
     d = tempfile.mkdtemp()
     rec = F.Reconstruction(os.path.join(BUNDLED, "spot.obj"), os.path.join(d, "run"),
                            F.FitConfig(res=64, iters=1000, views=8, image_size=size, batch=8))
-    phases = {k: [] for k in ("extraction", "scene update", "render", "backward", "total", "plain")}
-    # 1. the plain time of a step (no instrumentation)
-    for it in range(iters + 2):
-        t = time.perf_counter()
+    phases = {k: [] for k in ("extraction", "scene update", "render", "backward", "total")}
+    for it in range(2):  # warm-up
         rec.step(it)
-        dr.sync_thread()
-        if it >= 2:
-            phases["plain"].append(time.perf_counter() - t)
     # 2. the split, with the device synchronised between phases (slower)
     # instrument one step by hand (the same operations as Reconstruction.step)
     orig_render, orig_backward = F.R.render_mask, dr.backward
@@ -174,12 +195,17 @@ def main():
         calibration(a.meshes, write_section)
         return 0
     if not a.skip_timing:
-        rows = []
+        rows, plain = [], {}
+        load = os.getloadavg()[0]
         for size in (128, 256):
+            plain[size] = plain_steps(size, 8)
             ph = timing(size)
-            print(size, ph, flush=True)
-            rows.append(f"| {size}^2 | {ph['plain']:.3f} | " + " | ".join(
+            print(size, plain[size], ph, flush=True)
+            rounds = ", ".join(f"{x:.3f}" for x in plain[size][1])
+            rows.append(f"| {size}^2 | {plain[size][0]:.3f} ({rounds}) | " + " | ".join(
                 f"{ph[k]:.3f}" for k in ("extraction", "scene update", "render", "backward", "total")) + " |")
+        batch4 = plain_steps(128, 4)
+        met = plain[128][0] <= 0.5
         write_section("fit-timing", "\n".join([
             "## Reconstruction: seconds per iteration",
             "",
@@ -187,7 +213,8 @@ def main():
             "",
             "64^3 grid, spot.obj, all 8 views rendered per iteration (`batch 8`), `prb_projective` with "
             "sppi = sppc = 0, spp 4, spp_grad 1, sppp 1, guiding none, plus the differentiable depth pass. "
-            "`step` is the plain time of one iteration (median of 6 after 2 warm-up ones). The split is measured "
+            "`step` is the plain time of one iteration: the median of 18 (3 rounds of 6 after 2 warm-up "
+            "ones; the rounds' medians in brackets). The split is measured "
             "separately with the device synchronised after every phase, which serialises work and inflates the "
             "sum: `render` is the forward renders (mask and depth), `backward` the render adjoints and the "
             "extraction's backward; `scene update + rest` is everything else (writing the mesh, the BVH, the "
@@ -198,8 +225,10 @@ def main():
             "|---|---|---|---|---|---|---|",
             *rows,
             "",
-            "Target: <= 0.5 s per iteration at 128^2 with 8 views: not met. The default `batch 4` renders "
-            "half the views per iteration (about 0.4-0.5 s per step).",
+            f"Target: <= 0.5 s per iteration at 128^2 with 8 views: {'met' if met else 'not met'} "
+            f"({plain[128][0]:.3f} s). The default `batch 4` (half the views per iteration) takes "
+            f"{batch4[0]:.3f} s per step. Load average (1 min) when the run started: {load:.2f}; this "
+            "machine is shared, and the same code measured 0.69 s at 128^2 on a busier day.",
         ]))
     if a.skip_quality:
         return 0
