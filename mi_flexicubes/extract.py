@@ -304,7 +304,8 @@ def _empty(n_features):
 
 def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
                     qef_reg_scale: float = 1e-3, stats: dict | None = None,
-                    timings: dict | None = None, keep: dict | None = None) -> dict:
+                    timings: dict | None = None, keep: dict | None = None,
+                    apex_split: bool = False) -> dict:
     """Extract the FlexiCubes mesh.
 
     Args:
@@ -321,6 +322,10 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
             between phases, so only for measurements.
         keep: if a dict, receives the intermediate arrays that the
             tetrahedral mesh builds on (:mod:`mi_flexicubes.tetmesh`).
+        apex_split: split a quad along the diagonal that keeps both tets of
+            its pyramid (to the inside end of its edge) positive where only
+            one does; in training the quad's midpoint moves onto that
+            diagonal (for tetrahedral output).
 
     Returns:
         dict with ``vertices`` (Point3f), ``faces`` (Vector3u), ``l_dev``
@@ -456,6 +461,27 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
         g_main = g_anti = Float(1)
     # On a tie take the diagonal kaolin takes, so both give the same mesh.
     tie_anti = flip ^ (a2 == 1)
+    if apex_split:
+        # For a tetrahedral mesh: the quad's two triangles and the inside end
+        # of its edge form the pyramid's tets; where only one diagonal gives
+        # both a positive volume, take it (it decides the surface split too;
+        # in training the midpoint then sits on that diagonal, so the 4
+        # triangles around it subdivide the 2 and their tets stay positive).
+        v0 = cube_corner0(grid, cube2)[3]
+        step = _sel3(a2, UInt32(sx), UInt32(sy), UInt32(sz))
+        apex_v = dr.select(lower_inside, v0, v0 + step)
+        apex = grid_position(grid, inp["deform"], *vertex_coords(grid, apex_v), apex_v)
+        P = [dr.gather(mi.Point3f, dr.detach(verts), r) for r in (r0, r1, r2, r3)]
+        apex = dr.detach(apex)
+
+        def vol(a, b, c):  # 6 x the volume of tet (a, c, b, apex): positive when apex is inside
+            return dr.dot(c - a, dr.cross(b - a, apex - a))
+
+        ok_main = (vol(P[0], P[1], P[2]) > 0) & (vol(P[0], P[2], P[3]) > 0)
+        ok_anti = (vol(P[0], P[1], P[3]) > 0) & (vol(P[1], P[2], P[3]) > 0)
+        only_main, only_anti = ok_main & ~ok_anti, ok_anti & ~ok_main
+        g_main = dr.select(only_main, 1.0, dr.select(only_anti, 0.0, g_main))
+        g_anti = dr.select(only_anti, 1.0, dr.select(only_main, 0.0, g_anti))
     if keep is not None:
         keep.update(quad_surf=s2, quad_axis=a2, quad_lower_inside=lower_inside, quad_r=(r0, r1, r2, r3))
 

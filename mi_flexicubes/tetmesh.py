@@ -27,8 +27,11 @@ ring around the segment between its two dual vertices. Two inverted
 neighbours (C16/C19) join their ambiguous face's inside corners across it;
 the 4 tets around that diagonal (:data:`mi_flexicubes.tables.BRIDGE_RING`)
 fill the bridge.
-Every tet is positively oriented by construction (before deformation and
-weights move vertices).
+Tets are positive on an undeformed grid: each quad is split along a
+diagonal that keeps its pyramid positive where only one does (in training,
+its midpoint is put on that diagonal; :func:`~mi_flexicubes.extract.extract_surface`
+with ``apex_split``). Only a quad where neither diagonal does, or deformation
+that folds cells, leaves inverted tets (docs/tetmesh.md has the rates).
 
 Export: Gmsh MSH 2.2 ASCII (:func:`write_msh`, :func:`read_msh`), which Gmsh,
 meshio and ParaView read.
@@ -118,7 +121,8 @@ class FlexiCubesTetMesh:
 
     Attributes:
         vertices: (V,) ``mi.Point3f``, differentiable like the surface.
-        tets: (T,) ``mi.Vector4u``, positively oriented (``(b-a) . ((c-a) x (d-a)) > 0``).
+        tets: (T,) ``mi.Vector4u``, oriented so that ``(b-a) . ((c-a) x (d-a)) > 0``
+            (on an undeformed grid all but rare folded quads; see the module docs).
         num_surface_vertices: the first vertices are the surface's.
         surface: the :class:`~mi_flexicubes.mesh.FlexiCubesMesh` that bounds it.
     """
@@ -178,7 +182,7 @@ def _concat_u4(parts):
 def extract_tets(grid, inp: dict, training: bool = False):
     """Build the tetrahedral mesh; returns (FlexiCubesTetMesh fields as a dict, surface dict)."""
     keep = {}
-    surf = extract_surface(grid, inp, training=training, keep=keep)
+    surf = extract_surface(grid, inp, training=training, keep=keep, apex_split=True)
     if dr.width(surf["faces"]) == 0:
         return None, surf
     UInt32 = mi.UInt32

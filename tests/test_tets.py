@@ -44,14 +44,11 @@ def test_smooth_fields_give_a_conforming_filling(seed, training):
     assert st["overfull_faces"] == 0
     assert st["volume"] == pytest.approx(st["surface_volume"], rel=1e-5)
     assert st["max_edge_cells"] < 3.0
-    # slivers: a pyramid over a non-planar quad whose surface passes next to
-    # its inside grid vertex can be inverted (measured on these coarse blobs:
-    # up to ~4 % of the tets, each under 2 % of a cell's volume); not yet the
-    # "every tet positive" the tetrahedral mesh aims for
+    # every quad is split along a diagonal (training: its midpoint is put on
+    # one) that keeps its pyramid positive; only a quad where neither
+    # diagonal does could fold (measured: 2 tets of 26,672 on such blobs)
     neg = st["vol"][st["vol"] <= 0]
-    cell3 = float(np.prod(fc.grid.cell))
-    assert len(neg) < 0.06 * st["n"]
-    assert len(neg) == 0 or -neg.min() < 0.02 * cell3
+    assert len(neg) <= 0.001 * st["n"]
 
 
 def test_sphere_tets_positive_in_training_mode():
@@ -78,6 +75,8 @@ def test_random_fields_conforming_through_c16_c18_c19(kind):
         assert st["overfull_faces"] == 0
         assert st["volume"] == pytest.approx(st["surface_volume"], rel=1e-5)
         assert st["max_edge_cells"] < 3.0
+        # positive up to float32 rounding (binary fields give exactly flat pyramids)
+        assert np.all(st["vol"] > -1e-6 * float(np.prod(fc.grid.cell)))
         inside = s < 0
         cases = np.zeros((10, 10, 10), int)
         for c, (ox, oy, oz) in enumerate(tables.CORNER_OFFSETS):
