@@ -117,12 +117,40 @@ def run(names, tols, fine):
     return rows
 
 
+def fit_rows(iters):
+    """Reconstruction of the bundled spot.obj from 8 masks + depth at 128^2:
+    uniform 32^3, uniform 32^3 refined in the loop at half the iterations
+    (--refine-at, half of the surface cells), and uniform 64^3."""
+    import tempfile
+
+    from mi_flexicubes.fit import FitConfig, fit
+
+    out = []
+    path = os.path.join(BUNDLED, "spot.obj")
+    for label, res, refine in (("uniform 32^3", 32, ()), ("32^3, refined at iteration "
+                                                           f"{iters // 2}", 32, (iters // 2,)),
+                               ("uniform 64^3", 64, ())):
+        t = time.perf_counter()
+        rep = fit(path, os.path.join(tempfile.mkdtemp(), "run"),
+                  FitConfig(res=res, iters=iters, views=8, image_size=128, refine_at=refine,
+                            refine_fraction=0.5), progress=False)
+        m = rep["metrics"]
+        out.append(dict(config=label, faces=rep["faces"], cd=m["cd"], f1=m["f1"],
+                        nm=m["non_manifold_edges"] + m["non_manifold_vertices"], iou=rep["mask_iou"],
+                        seconds=time.perf_counter() - t))
+        print(f"[bench_octree] fit {label:32s} faces {rep['faces']:7d} CD {m['cd']:.3e} IoU {rep['mask_iou']:.3f} "
+              f"{out[-1]['seconds']:.0f} s", flush=True)
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--meshes", nargs="+", default=["spot", "bob_tri"])
     ap.add_argument("--tol", type=float, nargs="+", default=[0.1, 0.05, 0.03])
     ap.add_argument("--fine", action="store_true", help="also the uniform 128^3 grid")
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--fit-iters", type=int, default=300,
+                    help="iterations of the reconstruction comparison (0: skip it)")
     a = ap.parse_args()
     if not os.path.isdir(SHARED):
         print(f"[bench_octree] {SHARED} is absent: using the bundled spot.obj only")
@@ -151,6 +179,15 @@ def main():
                      f"{r['scd']:.3e} | {r['cd']:.3e} | {r['f1']:.3f} | {r['nm']} | {r['boundary']} | {r['seconds']:.3f} |")
     lines += ["", "The paper's Figure 14 (reconstruction, other units): uniform 32^3 2.1k triangles at CD 4.3, "
               "adaptive 64^3 4.5k at CD 2.5."]
+    if a.fit_iters:
+        fr = fit_rows(a.fit_iters)
+        lines += ["", f"In the reconstruction loop (`mi-flexicubes fit`, bundled spot.obj, 8 views of 128^2 with depth, "
+                  f"{a.fit_iters} iterations, batch 4): refinement at half the iterations splits the half of the "
+                  "surface cells with the largest running image-loss gradient (`--refine-at`, "
+                  "`--refine-fraction 0.5`). Final inference mesh against the reference:", "",
+                  "| grid | triangles | CD | F1 | mask IoU | non-manifold | seconds |", "|---|---:|---:|---:|---:|---:|---:|"]
+        lines += [f"| {r['config']} | {r['faces']} | {r['cd']:.3e} | {r['f1']:.3f} | {r['iou']:.3f} | {r['nm']} | "
+                  f"{r['seconds']:.0f} |" for r in fr]
     if not a.no_write:
         from _bench_doc import write_section
 

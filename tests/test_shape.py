@@ -70,10 +70,16 @@ def test_init_from_files(tmp_path):
             mi.load_string(XML.format(init=bad))
 
 
-def test_no_recompiles_after_warm_up_when_the_topology_changes():
-    """Kernel history: after warm-up, new vertex and face counts compile nothing."""
+@pytest.mark.parametrize("octree", [False, True], ids=["grid", "octree"])
+def test_no_recompiles_after_warm_up_when_the_topology_changes(octree):
+    """Kernel history: after warm-up, new vertex and face counts compile nothing
+    (on the grid, and on an octree refined in half of the box)."""
     views = R.fibonacci_views(2, 3.2)
     scene = mi.load_dict(R.mask_scene_dict({"type": "flexicubes", "resolution": 20}, views, 32, 40.0))
+    if octree:
+        shape = scene.shapes()[0]
+        shape.refine(shape.cells().leaf_min[:, 0] < 0)
+        assert shape.octree.max_level == 1
     params = mi.traverse(scene)
     opt = mi.ad.Adam(lr=0.02)
     for k in ("sdf", "deform", "alpha", "beta", "gamma"):
