@@ -217,3 +217,36 @@ def test_refine_options_are_checked(tmp_path):
         Reconstruction(SPOT, str(tmp_path / "a"), small(refine_at=(30,)))
     with pytest.raises(RunError, match="refine_fraction"):
         Reconstruction(SPOT, str(tmp_path / "b"), small(refine_at=(5,), refine_fraction=0.0))
+
+
+def test_split_backward_of_the_refinement_window_equals_one_backward():
+    """Before a refinement the step backpropagates the image surrogate first
+    (to read its SDF gradient) and the regularisers second; the sum must be
+    the gradient of one combined backward."""
+    import drjit as dr
+    import mitsuba as mi
+
+    import mi_flexicubes as mf
+
+    fc = mf.FlexiCubes(8)
+    s0 = (np.linalg.norm(fc.grid_vertices.numpy().T, axis=1) - 0.5).astype(np.float32)
+
+    def grads(split):
+        s = mi.Float(s0)
+        dr.enable_grad(s)
+        m = fc.extract(s, training=True)
+        surrogate = dr.sum(dr.dot(mi.Vector3f(m.vertices), mi.Vector3f(0.3, -0.2, 0.5)))
+        reg = 3.0 * dr.mean(m.l_dev)
+        if not split:
+            dr.backward(surrogate + reg)
+            return None, dr.grad(s).numpy()
+        dr.backward(surrogate, flags=dr.ADFlag.ClearInterior | dr.ADFlag.AllowNoGrad)
+        first = dr.grad(s).numpy().copy()
+        dr.backward(reg)
+        return first, dr.grad(s).numpy()
+
+    first, total = grads(True)
+    _, combined = grads(False)
+    assert np.abs(combined).max() > 0.1
+    assert np.allclose(total, combined, atol=1e-5)
+    assert not np.allclose(first, combined, atol=1e-3)  # the regulariser did contribute
