@@ -280,7 +280,24 @@ class Reconstruction:
 
     def __init__(self, reference: str, out: str, cfg: FitConfig, resume: bool = False):
         self.cfg, self.out, self.reference = cfg, out, reference
+        if any(int(r) < 1 or int(r) >= cfg.iters for r in cfg.refine_at):
+            raise RunError(f"refine_at: expected iterations in [1, {cfg.iters}), got {list(cfg.refine_at)}")
+        if not 0.0 < cfg.refine_fraction <= 1.0:
+            raise RunError(f"refine_fraction: expected a number in (0, 1], got {cfg.refine_fraction}")
+        if cfg.w_sdf > 0 and os.path.isdir(reference):
+            raise RunError("w_sdf: the SDF loss needs a reference mesh, not images")
         self._check_out(resume)
+        try:
+            self._start(resume)
+        except BaseException:
+            # a run that could not start leaves no files behind in a folder
+            # that was new or empty (so the same command can be run again)
+            if self._fresh:
+                self._discard_out()
+            raise
+
+    def _start(self, resume):
+        cfg, reference, out = self.cfg, self.reference, self.out
         rig = R.load_rig(cfg.rig or None)
         self.ref_mesh = None
         self.closed = False
@@ -317,10 +334,6 @@ class Reconstruction:
         self.keys = [f"object.{k}" for k in PARAMS]
         self._new_optimizer()
         self.err_acc = None
-        if any(int(r) < 1 or int(r) >= cfg.iters for r in cfg.refine_at):
-            raise RunError(f"refine_at: expected iterations in [1, {cfg.iters}), got {list(cfg.refine_at)}")
-        if not 0.0 < cfg.refine_fraction <= 1.0:
-            raise RunError(f"refine_fraction: expected a number in (0, 1], got {cfg.refine_fraction}")
         self.ref_mask_t = [mi.Float(m.ravel()) for m in self.ref_mask]
         self.ref_depth_t = None if self.ref_depth is None else [mi.Float(d.ravel()) for d in self.ref_depth]
         self.start, self.history, self.snapshots = 0, [], []
@@ -353,7 +366,19 @@ class Reconstruction:
         elif os.path.isdir(self.out) and os.listdir(self.out):
             raise RunError(f"out: {self.out} is not empty and holds no run of mi-flexicubes; "
                            "choose an empty or new folder (nothing was changed)")
+        self._fresh = not os.path.exists(self.out) or (os.path.isdir(self.out) and not os.listdir(self.out))
+        self._fresh_created = not os.path.exists(self.out)
         os.makedirs(self.out, exist_ok=True)
+
+    def _discard_out(self):
+        import shutil
+
+        if self._fresh_created:
+            shutil.rmtree(self.out, ignore_errors=True)
+            return
+        for name in os.listdir(self.out):
+            path = os.path.join(self.out, name)
+            shutil.rmtree(path, ignore_errors=True) if os.path.isdir(path) else os.remove(path)
 
     def _write_run_json(self):
         _atomic_json(os.path.join(self.out, "run.json"), {"run": self._run_id()})

@@ -141,8 +141,16 @@ def test_open_mesh_works_for_images_but_not_the_sdf_loss(tmp_path):
     trimesh.Trimesh(tm.vertices, tm.faces[keep], process=False).export(open_mesh)
     with pytest.raises(RunError, match="closed"):
         Reconstruction(str(open_mesh), str(tmp_path / "a"), small(w_sdf=2000.0))
-    report = fit(str(open_mesh), str(tmp_path / "b"), small(iters=5), progress=False)
+    # the failed start left nothing behind: the corrected command runs in the same folder
+    assert not (tmp_path / "a").exists()
+    report = fit(str(open_mesh), str(tmp_path / "a"), small(iters=5), progress=False)
     assert report["faces"] > 0 and report["reference_closed"] is False
+    # a folder that held the user's own files is never emptied
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "mine.txt").write_text("keep")
+    with pytest.raises(RunError, match="not empty"):
+        Reconstruction(str(open_mesh), str(tmp_path / "c"), small(iters=5))
+    assert (tmp_path / "c" / "mine.txt").read_text() == "keep"
 
 
 def test_sdf_loss_on_a_closed_mesh(tmp_path):
