@@ -537,6 +537,9 @@ class Octree:
 
 
 def _build_topology(tree: Octree) -> dict:
+    """The octree's index arrays (numpy): vertices (deduplicated leaf corners
+    on the finest lattice), the leaves' corner ids, each vertex's finest cell
+    size, the hanging constraints, face neighbours and minimal edges."""
     lmax = tree.max_level
     lv, co = tree.levels, tree.coords
     sc = (1 << (lmax - lv)).astype(np.int64)
@@ -559,7 +562,20 @@ def _build_topology(tree: Octree) -> dict:
     def vid(x):
         return np.searchsorted(uniq, vkey(x))
 
-    # hanging vertices: not a corner of some adjacent leaf; the coarsest such leaf constrains it
+    passes = _hanging_passes(tree, vcoords, leaf_corners, sc)
+    neighbours, finer = _face_neighbours(tree)
+    rows = _minimal_edges(tree, sc, vid)
+    return dict(lmax=lmax, vertex_coords=vcoords, leaf_corners=leaf_corners, vertex_cell=vertex_cell,
+                passes=passes, neighbours=neighbours, finer=finer, rows=rows)
+
+
+def _hanging_passes(tree, vcoords, leaf_corners, sc):
+    """Hanging vertices grouped by the level of the leaf that constrains them:
+    a list of ``(vertex ids, 4 cyclic source corners, is_face, leaf, face)``."""
+    lmax, lv, co = tree.max_level, tree.levels, tree.coords
+    off = tables.CORNER_OFFSETS
+    nv = len(vcoords)
+    # not a corner of some adjacent leaf: the coarsest such leaf constrains it
     best = np.full(nv, -1, np.int64)
     for d in off - 1:
         cov = tree._cover(lmax, vcoords + d)
@@ -600,9 +616,15 @@ def _build_topology(tree: Octree) -> dict:
         for level in np.unique(lv[D]):
             sel = lv[D] == level
             passes.append((hang[sel], src[sel], is_face[sel], D[sel], face[sel]))
+    return passes
 
-    # face neighbours (face 2 axis + side): the leaf of the same level across
-    # each face, _FINER where finer leaves are, none otherwise
+
+def _face_neighbours(tree):
+    """(L, 6) uint32: the leaf of the same level across each face (face
+    ``2 axis + side``), _FINER where finer leaves are, _NONE otherwise; and
+    (L, 6, 4): those finer leaves, by the corner of the face they touch."""
+    lv, co = tree.levels, tree.coords
+    off = tables.CORNER_OFFSETS
     neighbours = np.full((tree.n_leaves, 6), _NONE, np.uint32)
     finer = np.full((tree.n_leaves, 6, 4), _NONE, np.uint32)
     for a in range(3):
@@ -626,8 +648,16 @@ def _build_topology(tree: Octree) -> dict:
                         raise RuntimeError("octree: a face borders leaves more than one level finer "
                                            "(the octree is not 2:1 balanced)")
                     finer[fin, 2 * a + side, j] = g
+    return neighbours, finer
 
-    # minimal edges, each emitted once by its canonical finest leaf
+
+def _minimal_edges(tree, sc, vid):
+    """The interior minimal edges, each once (from the first leaf of its own
+    level around it): end vertices ``a`` (lower), ``b``, ``axis``, and per
+    quadrant (counter-clockwise) the leaf and its vertex code (see
+    :func:`_octree_vertex_table`)."""
+    lv, co = tree.levels, tree.coords
+    off = tables.CORNER_OFFSETS
     rows = {k: [] for k in ("a", "b", "axis", "leaf", "code")}
     for level in np.unique(lv):
         level = int(level)
@@ -684,12 +714,9 @@ def _build_topology(tree: Octree) -> dict:
             rows["leaf"].append(np.stack(qleaf, 1))
             rows["code"].append(np.stack(qcode, 1))
     if rows["a"]:
-        rows = {k: np.concatenate(x) for k, x in rows.items()}
-    else:
-        rows = dict(a=np.zeros(0, np.int64), b=np.zeros(0, np.int64), axis=np.zeros(0, np.int64),
-                    leaf=np.zeros((0, 4), np.int64), code=np.zeros((0, 4), np.int64))
-    return dict(lmax=lmax, vertex_coords=vcoords, leaf_corners=leaf_corners, vertex_cell=vertex_cell,
-                passes=passes, neighbours=neighbours, finer=finer, rows=rows)
+        return {k: np.concatenate(x) for k, x in rows.items()}
+    return dict(a=np.zeros(0, np.int64), b=np.zeros(0, np.int64), axis=np.zeros(0, np.int64),
+                leaf=np.zeros((0, 4), np.int64), code=np.zeros((0, 4), np.int64))
 
 
 def _empty():
