@@ -16,11 +16,16 @@ import sys, numpy as np
 import mi_flexicubes as mf
 mf.select_variant(sys.argv[1])
 import drjit as dr, mitsuba as mi
-fc = mf.FlexiCubes(24)
+if sys.argv[3] == "grid":
+    fc = mf.FlexiCubes(24)
+    nv, nc, pts = fc.n_vertices, fc.n_cubes, fc.grid_vertices.numpy().T
+else:  # an octree refined in half of the box
+    fc, _ = mf.Octree.uniform(12).refine_where(lambda lo, size: lo[:, 0] < 0)
+    nv, nc, pts = fc.n_vertices, fc.n_leaves, fc.vertices
 rng = np.random.default_rng(0)
-s = (dr.norm(fc.grid_vertices) - 0.6).numpy() + rng.normal(0, 0.02, fc.n_vertices)
-w = dict(alpha=rng.normal(size=fc.n_cubes * 8), beta=rng.normal(size=fc.n_cubes * 12),
-         gamma=rng.normal(size=fc.n_cubes), deform=rng.normal(size=fc.n_vertices * 3) * 0.3)
+s = np.linalg.norm(pts, axis=1) - 0.6 + rng.normal(0, 0.02, nv)
+w = dict(alpha=rng.normal(size=nc * 8), beta=rng.normal(size=nc * 12),
+         gamma=rng.normal(size=nc), deform=rng.normal(size=nv * 3) * 0.3)
 x = {k: mi.Float(v.astype(np.float32)) for k, v in w.items()}
 sd = mi.Float(s.astype(np.float32))
 for v in list(x.values()) + [sd]:
@@ -32,11 +37,12 @@ np.savez(sys.argv[2], v=v, f=f, g=dr.grad(sd).numpy(), ga=dr.grad(x["alpha"]).nu
 """
 
 
-def test_cuda_matches_llvm(tmp_path):
+@pytest.mark.parametrize("kind", ["grid", "octree"])
+def test_cuda_matches_llvm(tmp_path, kind):
     out = {}
     for variant in ("llvm_ad_rgb", "cuda_ad_rgb"):
         path = tmp_path / f"{variant}.npz"
-        r = subprocess.run([sys.executable, "-c", SCRIPT, variant, str(path)], capture_output=True,
+        r = subprocess.run([sys.executable, "-c", SCRIPT, variant, str(path), kind], capture_output=True,
                            text=True, timeout=600, env=dict(os.environ))
         assert r.returncode == 0, r.stderr
         out[variant] = np.load(path)
