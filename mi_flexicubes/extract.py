@@ -443,18 +443,7 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
     r1 = dr.select(flip, qv[3], qv[1])
     r3 = dr.select(flip, qv[1], qv[3])
     if grad_func is not None:
-        from .qef import split_scores, vertex_normals
-
-        dr.eval(r0, r1, r2, r3)
-        f_main, f_anti = split_scores([dr.gather(mi.Point3f, verts, r) for r in (r0, r1, r2, r3)],
-                                      grad_func)
-        # Where both splits face the field equally well (flat regions), use
-        # kaolin's rule: the diagonal whose end gradients agree best.
-        nrm = vertex_normals(verts, grad_func)
-        n = [dr.gather(mi.Vector3f, nrm, r) for r in (r0, r1, r2, r3)]
-        tie = dr.abs(f_main - f_anti) < 1e-3
-        g_main = dr.select(tie, dr.dot(n[0], n[2]), f_main)
-        g_anti = dr.select(tie, dr.dot(n[1], n[3]), f_anti)
+        g_main, g_anti = qef_split_scores(verts, (r0, r1, r2, r3), grad_func)
     elif qg:
         g_main, g_anti = qg[0] * qg[2], qg[1] * qg[3]
     else:
@@ -487,6 +476,21 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
 
     return triangulate(verts, feats, l_dev, (r0, r1, r2, r3), g_main, g_anti, tie_anti, training,
                        n_dual, keep=keep, timer=timer)
+
+
+def qef_split_scores(verts, R4, grad_func):
+    """``(g_main, g_anti)`` for QEF placement: how well each diagonal's two
+    triangles face along the SDF gradient (:func:`mi_flexicubes.qef.split_scores`);
+    where both do equally well (flat regions), kaolin's rule: the diagonal
+    whose end gradients agree best."""
+    from .qef import split_scores, vertex_normals
+
+    dr.eval(*R4)
+    f_main, f_anti = split_scores([dr.gather(mi.Point3f, verts, r) for r in R4], grad_func)
+    nrm = vertex_normals(verts, grad_func)
+    n = [dr.gather(mi.Vector3f, nrm, r) for r in R4]
+    tie = dr.abs(f_main - f_anti) < 1e-3
+    return dr.select(tie, dr.dot(n[0], n[2]), f_main), dr.select(tie, dr.dot(n[1], n[3]), f_anti)
 
 
 def _drop_degenerate(faces):

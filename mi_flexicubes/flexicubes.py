@@ -120,14 +120,7 @@ class FlexiCubes:
         g = self.grid
         nv, nc = g.n_vertices, g.n_cubes
         vs, cs = g.vertex_shape, g.cube_shape
-        if not isinstance(weight_scale, (int, float)) or not 0.0 < float(weight_scale) < 1.0:
-            raise ValueError(f"weight_scale: expected a number in (0, 1), got {weight_scale!r}")
-        if not isinstance(qef_reg_scale, (int, float)) or not float(qef_reg_scale) > 0.0:
-            raise ValueError(f"qef_reg_scale: expected a number > 0, got {qef_reg_scale!r}")
-        if grad_func is not None and not callable(grad_func):
-            raise ValueError(f"grad_func: expected a callable or None, got {type(grad_func).__name__}")
-        if grad_func is not None and training:
-            raise ValueError("training: QEF placement (grad_func) is inference-only; pass training=False")
+        check_options(weight_scale, qef_reg_scale, grad_func, training)
         if tetmesh and (grad_func is not None or features is not None):
             raise ValueError("tetmesh: tetrahedral output takes neither grad_func nor features")
         inp = dict(
@@ -159,6 +152,18 @@ class FlexiCubes:
             feats = _interleave(out["features"], dr.width(out["vertices"]))
         return FlexiCubesMesh(vertices=out["vertices"], faces=out["faces"], l_dev=out["l_dev"],
                               features=feats, num_dual_vertices=out["n_dual"])
+
+
+def check_options(weight_scale, qef_reg_scale, grad_func, training) -> None:
+    """ValueError naming the argument for invalid extraction options."""
+    if not isinstance(weight_scale, (int, float)) or not 0.0 < float(weight_scale) < 1.0:
+        raise ValueError(f"weight_scale: expected a number in (0, 1), got {weight_scale!r}")
+    if not isinstance(qef_reg_scale, (int, float)) or not float(qef_reg_scale) > 0.0:
+        raise ValueError(f"qef_reg_scale: expected a number > 0, got {qef_reg_scale!r}")
+    if grad_func is not None and not callable(grad_func):
+        raise ValueError(f"grad_func: expected a callable or None, got {type(grad_func).__name__}")
+    if grad_func is not None and training:
+        raise ValueError("training: QEF placement (grad_func) is inference-only; pass training=False")
 
 
 def _interleave(channels, n) -> mi.TensorXf:

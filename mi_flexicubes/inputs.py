@@ -75,6 +75,10 @@ def feature_channels(name: str, value, n: int, grid_shape: tuple) -> int:
         shape = tuple(value.shape) if hasattr(value, "shape") else np.asarray(value).shape
         if len(shape) == 2 and shape[0] == n:
             return int(shape[1])
+        if grid_shape is None:  # octree vertices: no grid layout
+            if shape == (n,):
+                return 1
+            raise ValueError(f"{name}: expected shape ({n}, C) or ({n},), got {shape}")
         if len(shape) == 4 and shape[:3] == tuple(grid_shape):
             return int(shape[3])
         if shape in ((n,), tuple(grid_shape)):

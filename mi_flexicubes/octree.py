@@ -74,7 +74,8 @@ import mitsuba as mi
 import numpy as np
 
 from . import tables
-from .extract import _activate_gamma, _compact, _Corners, _gather_var, _tables, dual_vertices, triangulate
+from .extract import (_activate_gamma, _compact, _Corners, _gather_var, _tables, dual_vertices, qef_split_scores,
+                      triangulate)
 from .inputs import as_flat
 from .mesh import FlexiCubesMesh
 from .variant import select_variant
@@ -436,6 +437,23 @@ class Octree:
             p = mi.Point3f(dr.select(hang, _gather3(pm, slot, hang), p))
         return s, p
 
+    def constrained_features(self, features, n_features: int):
+        """Per-vertex features (flat, ``vertex * C + channel``) with hanging
+        vertices interpolated like positions; same layout, differentiable."""
+        D = self._dr
+        idx = dr.arange(mi.UInt32, self.n_vertices)
+        channels = []
+        for ch in range(n_features):
+            f = dr.gather(mi.Float, features, idx * n_features + ch)
+            for slot, src, *_ in D["passes"]:
+                mean = 0.25 * sum((dr.gather(mi.Float, f, j) for j in src), mi.Float(0))
+                hang = slot != _NONE
+                f = dr.select(hang, dr.gather(mi.Float, mean, slot, hang), f)
+            channels.append(f)
+        flat = dr.arange(mi.UInt32, self.n_vertices * n_features)
+        v, c = flat // n_features, flat % n_features
+        return sum((dr.gather(mi.Float, channels[ch], v, c == ch) for ch in range(n_features)), mi.Float(0))
+
     def sample(self, fn) -> mi.Float:
         """``fn`` (callable on an (Nv, 3) numpy array) at the vertices, as mi.Float."""
         return mi.Float(np.asarray(fn(self.vertices), np.float32).ravel())
@@ -505,8 +523,9 @@ class Octree:
         return corners, weights
 
     # ---- extraction
-    def extract(self, sdf, *, alpha=None, beta=None, gamma=None, deform=None, training: bool = False,
-                weight_scale: float = 0.99, stats: dict | None = None) -> FlexiCubesMesh:
+    def extract(self, sdf, *, alpha=None, beta=None, gamma=None, deform=None, features=None,
+                training: bool = False, grad_func=None, weight_scale: float = 0.99,
+                qef_reg_scale: float = 1e-3, stats: dict | None = None) -> FlexiCubesMesh:
         """Extract the FlexiCubes surface ``sdf = 0`` over the leaves.
 
         Args:
@@ -515,15 +534,22 @@ class Octree:
             alpha, beta, gamma: 8, 12, 1 raw weights per leaf, or None.
             deform: 3 raw offsets per vertex (``tanh(d) * cell / 2`` with the
                 side of the finest leaf at that vertex), or None.
+            features: C values per vertex to interpolate (``(Nv, C)`` or a flat
+                Float of ``Nv C``; hanging entries interpolated like the SDF), or None.
             training: 4 triangles per quad around its gamma-weighted midpoint.
+            grad_func: SDF gradient ``f(mi.Point3f) -> mi.Vector3f`` for QEF
+                placement (inference only), as in :meth:`FlexiCubes.extract`.
             weight_scale: in (0, 1), the range of the weight activations.
+            qef_reg_scale: > 0, pull of the QEF towards the centroid.
             stats: if a dict, receives ``surface_leaves``, ``dual_vertices``, ``quads``.
 
         Returns:
-            :class:`~mi_flexicubes.mesh.FlexiCubesMesh` (features None).
+            :class:`~mi_flexicubes.mesh.FlexiCubesMesh`.
         """
-        if not isinstance(weight_scale, (int, float)) or not 0.0 < float(weight_scale) < 1.0:
-            raise ValueError(f"weight_scale: expected a number in (0, 1), got {weight_scale!r}")
+        from .flexicubes import _interleave, check_options
+        from .inputs import feature_channels
+
+        check_options(weight_scale, qef_reg_scale, grad_func, training)
         nv, nl = self.n_vertices, self.n_leaves
         inp = dict(sdf=as_flat("sdf", sdf, nv, 1, None, check_finite=True),
                    alpha=None if alpha is None else as_flat("alpha", alpha, nl, 8, None),
@@ -531,9 +557,16 @@ class Octree:
                    gamma=None if gamma is None else as_flat("gamma", gamma, nl, 1, None),
                    deform=None if deform is None else as_flat("deform", deform, nv, 3, None),
                    features=None, n_features=0, weight_scale=float(weight_scale))
-        out = _extract(self, inp, training, stats)
+        if features is not None:
+            nf = feature_channels("features", features, nv, None)
+            inp["features"] = as_flat("features", features, nv, nf, None)
+            inp["n_features"] = nf
+        out = _extract(self, inp, training, stats, grad_func, float(qef_reg_scale))
+        feats = None
+        if features is not None:
+            feats = _interleave(out["features"], dr.width(out["vertices"]))
         return FlexiCubesMesh(vertices=out["vertices"], faces=out["faces"], l_dev=out["l_dev"],
-                              features=None, num_dual_vertices=out["n_dual"])
+                              features=feats, num_dual_vertices=out["n_dual"])
 
 
 def _build_topology(tree: Octree) -> dict:
@@ -719,11 +752,12 @@ def _minimal_edges(tree, sc, vid):
                 leaf=np.zeros((0, 4), np.int64), code=np.zeros((0, 4), np.int64))
 
 
-def _empty():
-    return dict(vertices=mi.Point3f(), faces=mi.Vector3u(), l_dev=mi.Float(), features=[], n_dual=0)
+def _empty(n_features=0):
+    return dict(vertices=mi.Point3f(), faces=mi.Vector3u(), l_dev=mi.Float(),
+                features=[mi.Float() for _ in range(n_features)], n_dual=0)
 
 
-def _extract(tree: Octree, inp: dict, training: bool, stats) -> dict:
+def _extract(tree: Octree, inp: dict, training: bool, stats, grad_func=None, qef_reg_scale=1e-3) -> dict:
     T = _tables()
     U, Float = mi.UInt32, mi.Float
     D = tree._dr
@@ -737,7 +771,7 @@ def _extract(tree: Octree, inp: dict, training: bool, stats) -> dict:
     surf = dr.compress((case != 0) & (case != 255))
     n_surf = dr.width(surf)
     if n_surf == 0 or D["rows"] is None:
-        return _empty()
+        return _empty(inp["n_features"])
     case_s = dr.gather(U, case, surf)
     amb = dr.gather(U, T["amb"], case_s)
     flag = amb != 0
@@ -800,8 +834,12 @@ def _extract(tree: Octree, inp: dict, training: bool, stats) -> dict:
     dleaf = dr.gather(U, surf, s_of)
     vids = [dr.gather(U, D["corners"][c], dleaf) for c in range(8)]
     pos = [_gather3(p_eff, i) for i in vids]
-    cor = _Corners(dict(inp, sdf=s_eff), vids, pos, s_of, alpha_s)
-    verts, feats, l_dev, _, _ = dual_vertices(cor, dr.gather(U, case_r, s_of), k_of, s_of, beta_s, inp)
+    inp_c = dict(inp, sdf=s_eff)
+    if inp["n_features"]:
+        inp_c["features"] = tree.constrained_features(inp["features"], inp["n_features"])
+    cor = _Corners(inp_c, vids, pos, s_of, alpha_s)
+    verts, feats, l_dev, _, _ = dual_vertices(cor, dr.gather(U, case_r, s_of), k_of, s_of, beta_s, inp,
+                                              grad_func, qef_reg_scale)
     dr.eval(verts, l_dev)
 
     # faces from sign-changing minimal edges
@@ -813,7 +851,7 @@ def _extract(tree: Octree, inp: dict, training: bool, stats) -> dict:
     if stats is not None:
         stats.update(surface_leaves=n_surf, dual_vertices=n_dual, quads=n_quads)
     if n_quads == 0:
-        out = _empty()
+        out = _empty(inp["n_features"])
         out.update(n_dual=n_dual)
         return out
     flip = ~dr.gather(mi.Bool, sa, rows)
@@ -838,7 +876,9 @@ def _extract(tree: Octree, inp: dict, training: bool, stats) -> dict:
     r0, r2 = qv[0], qv[2]
     r1 = dr.select(flip, qv[3], qv[1])
     r3 = dr.select(flip, qv[1], qv[3])
-    if qg:
+    if grad_func is not None:
+        g_main, g_anti = qef_split_scores(verts, (r0, r1, r2, r3), grad_func)
+    elif qg:
         g_main, g_anti = qg[0] * qg[2], qg[1] * qg[3]
     else:
         g_main = g_anti = Float(1)

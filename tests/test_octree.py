@@ -122,7 +122,7 @@ def test_refined_region_matches_the_fine_uniform_grid():
     assert n_coarse < len(ft) < len(fu)
 
 
-NAMES = ["sdf", "alpha", "beta", "gamma", "deform"]
+NAMES = ["sdf", "alpha", "beta", "gamma", "deform", "features"]
 
 
 def _grad_setup():
@@ -131,7 +131,8 @@ def _grad_setup():
     s = np.linalg.norm(tree.vertices - 0.05, axis=1) - 0.55 + rng.normal(0, 0.05, tree.n_vertices)
     s = np.where(np.abs(s) < 0.02, 0.02 * np.sign(s) + (s == 0) * 0.02, s)
     arrays = dict(sdf=s, alpha=rng.normal(0, 0.5, 8 * tree.n_leaves), beta=rng.normal(0, 0.5, 12 * tree.n_leaves),
-                  gamma=rng.normal(0, 0.5, tree.n_leaves), deform=rng.normal(0, 0.3, 3 * tree.n_vertices))
+                  gamma=rng.normal(0, 0.5, tree.n_leaves), deform=rng.normal(0, 0.3, 3 * tree.n_vertices),
+                  features=rng.normal(0, 1, 2 * tree.n_vertices))
     return tree, arrays
 
 
@@ -140,9 +141,10 @@ def _loss(tree, arrays, grad=None):
     if grad:
         dr.enable_grad(x[grad])
     m = tree.extract(x["sdf"], alpha=x["alpha"], beta=x["beta"], gamma=x["gamma"], deform=x["deform"],
-                     training=True)
+                     features=mi.TensorXf(x["features"], shape=(tree.n_vertices, 2)), training=True)
     v = m.vertices
-    return dr.sum(dr.squared_norm(v) * (1 + 0.3 * v.x)) + 3 * dr.mean(m.l_dev), x
+    return (dr.sum(dr.squared_norm(v) * (1 + 0.3 * v.x)) + 3 * dr.mean(m.l_dev)
+            + 0.1 * dr.sum(dr.square(m.features.array))), x
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -152,7 +154,7 @@ def test_octree_gradients_match_finite_differences(name):
     dr.backward(loss)
     g = dr.grad(x[name]).numpy()
     assert np.all(np.isfinite(g))
-    if name in ("sdf", "deform"):  # constrained entries get no gradient
+    if name in ("sdf", "deform", "features"):  # constrained entries get no gradient
         per_vertex = np.abs(g.reshape(tree.n_vertices, -1)).sum(1)
         assert np.all(per_vertex[tree.hanging] == 0)
     idx = np.argsort(-np.abs(g))[:5]
@@ -192,3 +194,34 @@ def test_bad_input_names_the_argument():
         tree.extract(np.zeros(tree.n_vertices, np.float32), alpha=np.zeros(3, np.float32))
     with pytest.raises(ValueError, match="sdf"):
         tree.extract(np.full(tree.n_vertices, np.nan, np.float32))
+
+
+def test_features_and_qef_on_the_octree():
+    """Features interpolate like positions (a linear feature of position is
+    reproduced at every output vertex); QEF placement with the box's exact
+    gradient puts vertices on its edges, on an unrefined octree exactly as on
+    the uniform grid."""
+    from mi_flexicubes import sdf as sdfs
+
+    tree, _ = Octree.uniform(10).refine_where(lambda lo, size: lo[:, 2] < 0)
+    f, grad = sdfs.get("cube")
+    s = f(mi.Point3f(*[mi.Float(x) for x in tree.vertices.T.astype(np.float32)]))
+    feat = (tree.vertices @ np.array([[1.0, 0.5], [-2.0, 0.0], [0.3, 1.0]])).astype(np.float32)
+    for training in (False, True):
+        m = tree.extract(s, features=feat, training=training)
+        v = m.numpy()[0]
+        want = v @ np.array([[1.0, 0.5], [-2.0, 0.0], [0.3, 1.0]])
+        assert m.features.shape == (len(v), 2)
+        assert np.allclose(m.features.numpy(), want, atol=1e-4)
+    q = tree.extract(s, grad_func=grad)
+    vq, fq = q.numpy()
+    assert is_closed_manifold(fq)
+    assert np.abs(f(mi.Point3f(*[mi.Float(x) for x in vq.T])).numpy()).max() < 0.02
+    flat = Octree.uniform(10)
+    s0 = f(mi.Point3f(*[mi.Float(x) for x in flat.vertices.T.astype(np.float32)]))
+    a = mf.FlexiCubes(10).extract(s0, grad_func=grad).numpy()
+    b = flat.extract(s0, grad_func=grad).numpy()
+    c = compare_meshes(*a, *b, tol=1e-5)
+    assert c["unmatched_a"] == c["unmatched_b"] == c["faces_only_a"] == c["faces_only_b"] == 0, c
+    with pytest.raises(ValueError, match="training"):
+        tree.extract(s, grad_func=grad, training=True)
