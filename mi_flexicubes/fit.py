@@ -415,7 +415,13 @@ class Reconstruction:
             from .octree import Octree
 
             old = self.shape.cells()
-            tree = Octree(old.root_res, old.bbox, ck["octree_levels"], ck["octree_coords"])
+            try:
+                tree = Octree(old.root_res, old.bbox, ck["octree_levels"], ck["octree_coords"])
+            except ValueError as e:
+                raise RunError(f"resume: the octree in {self._ckpt()} is invalid: {e}") from None
+            if tree.n_vertices != len(ck["p_sdf"]):
+                raise RunError(f"resume: {self._ckpt()} holds {len(ck['p_sdf'])} SDF values for an octree "
+                               f"of {tree.n_vertices} vertices")
             self.shape.set_octree(tree, ck["p_sdf"])
             self._new_optimizer()
         if "err_acc" in ck:

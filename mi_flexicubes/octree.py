@@ -186,6 +186,28 @@ class Octree:
             keys = self._key(int(lv), self.coords[ids])
             order = np.argsort(keys, kind="stable")
             self._index[int(lv)] = (keys[order], ids[order])
+        if levels is not None:
+            self._check_partition()
+
+    def _check_partition(self):
+        """ValueError unless the leaves tile the root grid exactly once."""
+        if self.n_leaves == 0 or self.levels.min() < 0 or self.levels.max() > 20:
+            raise ValueError("levels: expected levels in [0, 20] for at least one leaf")
+        res = self.root_res[None] * (1 << self.levels)[:, None]
+        if np.any((self.coords < 0) | (self.coords >= res)):
+            raise ValueError("coords: a leaf lies outside the root grid")
+        for lv, (keys, _) in self._index.items():
+            if np.any(keys[1:] == keys[:-1]):
+                raise ValueError(f"coords: two leaves of level {lv} share their coordinates")
+        for lv in self._index:
+            ids = np.nonzero(self.levels == lv)[0]
+            for m in range(lv):
+                if np.any(self._find(m, self.coords[ids] >> (lv - m)) >= 0):
+                    raise ValueError(f"levels/coords: a leaf of level {lv} lies inside a leaf of level {m}")
+        covered = np.sum(0.125 ** self.levels.astype(np.float64))
+        if not np.isclose(covered, float(np.prod(self.root_res))):
+            raise ValueError(f"levels/coords: the leaves cover {covered:g} root cells of "
+                             f"{int(np.prod(self.root_res))}: they must tile the root grid")
 
     # ---- construction
     @classmethod

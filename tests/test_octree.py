@@ -194,6 +194,14 @@ def test_bad_input_names_the_argument():
         tree.extract(np.zeros(tree.n_vertices, np.float32), alpha=np.zeros(3, np.float32))
     with pytest.raises(ValueError, match="sdf"):
         tree.extract(np.full(tree.n_vertices, np.nan, np.float32))
+    # leaves that do not tile the root grid (a checkpoint from elsewhere, a typo)
+    fine, _ = tree.refine(np.arange(tree.n_leaves) == 0)
+    with pytest.raises(ValueError, match="tile"):
+        Octree(3, levels=fine.levels[1:], coords=fine.coords[1:])
+    with pytest.raises(ValueError, match="inside a leaf"):
+        Octree(3, levels=np.r_[fine.levels, 0], coords=np.r_[fine.coords, [[0, 0, 0]]])
+    with pytest.raises(ValueError, match="outside"):
+        Octree(3, levels=[0], coords=[[3, 0, 0]])
 
 
 def test_features_and_qef_on_the_octree():
