@@ -4,8 +4,8 @@
   32^3, 300 iterations, 8 views of 64^2: a few minutes on two cores), with
   its mesh, renders and metrics under ``--out``;
 * ``fit``: the full reconstruction (:mod:`mi_flexicubes.fit`);
-* ``extract``: sample a built-in SDF, extract the FlexiCubes mesh, write a PLY
-  and print its statistics;
+* ``extract``: sample a built-in SDF, extract the FlexiCubes mesh (on an
+  adaptive octree with ``--levels``), write a PLY and print its statistics;
 * ``shapes``: ``extract`` for the torus, the sphere and (with QEF) the
   rotated cube.
 """
@@ -31,17 +31,31 @@ def _stats(mesh, elapsed):
                 seconds=round(elapsed, 4))
 
 
-def _extract(shape, res, qef, variant):
+def _extract(shape, res, qef, variant, levels=0, tol=0.05):
     import mi_flexicubes as mf
 
     mf.select_variant(variant)
+    import mitsuba as mi
+    import numpy as np
+
     from mi_flexicubes import sdf as sdfs
 
     f, grad = sdfs.get(shape)
-    fc = mf.FlexiCubes(res)
-    values = f(fc.grid_vertices)
+    if levels:  # an adaptive octree refined where the grid misses the SDF
+
+        def f_np(x):
+            x = np.asarray(x, np.float32)
+            return f(mi.Point3f(*[mi.Float(c) for c in x.T])).numpy()
+
+        cells = mf.Octree.uniform(res)
+        for _ in range(levels):
+            cells, _ = cells.refine_by_sdf(f_np, tol=tol)
+        values = cells.sample(f_np)
+    else:
+        cells = mf.FlexiCubes(res)
+        values = f(cells.grid_vertices)
     t = time.perf_counter()
-    mesh = fc.extract(values, grad_func=grad if qef else None)
+    mesh = cells.extract(values, grad_func=grad if qef else None)
     mesh.numpy()
     return mesh, time.perf_counter() - t
 
@@ -55,7 +69,9 @@ def _write(mesh, path):
 
 
 def cmd_extract(args):
-    mesh, el = _extract(args.shape, args.res, args.qef, args.variant)
+    if args.levels < 0 or not args.tol > 0:
+        raise SystemExit("mi-flexicubes extract: --levels: expected an integer >= 0 and --tol a number > 0")
+    mesh, el = _extract(args.shape, args.res, args.qef, args.variant, args.levels, args.tol)
     _write(mesh, args.out)
     st = _stats(mesh, el)
     st["out"] = args.out
@@ -161,6 +177,9 @@ def main(argv=None):
     e.add_argument("--shape", default="sphere", choices=["sphere", "torus", "cube"])
     e.add_argument("--res", type=int, default=64)
     e.add_argument("--qef", action="store_true", help="QEF placement with the analytic gradient")
+    e.add_argument("--levels", type=int, default=0,
+                   help="refine an adaptive octree this many levels where the grid misses the SDF (default 0)")
+    e.add_argument("--tol", type=float, default=0.05, help="refinement tolerance, a fraction of a cell (default 0.05)")
     e.add_argument("--out", default="out/mesh.ply")
     d = sub.add_parser("shapes", help="extract the built-in shapes and print their statistics")
     d.add_argument("--res", type=int, default=64)

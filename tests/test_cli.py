@@ -28,6 +28,12 @@ def test_extract_command(tmp_path, capsys):
     assert main(["extract", "--shape", "torus", "--res", "12", "--out", str(out)]) == 0
     st = json.loads(capsys.readouterr().out)
     assert st["watertight"] and out.exists() and not (tmp_path / "m.ply.tmp").exists()
+    # on an adaptive octree: more triangles where the torus curves, still closed
+    assert main(["extract", "--shape", "torus", "--res", "12", "--levels", "1", "--tol", "0.02",
+                 "--out", str(tmp_path / "a.ply")]) == 0
+    sa = json.loads(capsys.readouterr().out)
+    assert sa["watertight"] and sa["winding_consistent"] and sa["faces"] > st["faces"]
+    assert abs(sa["volume"] - st["volume"]) < 0.1 * st["volume"]
 
 
 def test_readme_commands_and_ci_agree():
