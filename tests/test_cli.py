@@ -4,6 +4,7 @@ import json
 import os
 import re
 
+import numpy as np
 import trimesh
 
 from mi_flexicubes.cli import main
@@ -33,7 +34,8 @@ def test_extract_command(tmp_path, capsys):
                  "--out", str(tmp_path / "a.ply")]) == 0
     sa = json.loads(capsys.readouterr().out)
     assert sa["watertight"] and sa["winding_consistent"] and sa["faces"] > st["faces"]
-    assert abs(sa["volume"] - st["volume"]) < 0.1 * st["volume"]
+    exact = 2 * np.pi ** 2 * 0.5 * 0.2 ** 2  # the built-in torus: major 0.5, minor 0.2
+    assert abs(sa["volume"] - exact) < 0.5 * abs(st["volume"] - exact)
 
 
 def test_readme_commands_and_ci_agree():
