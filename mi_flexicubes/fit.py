@@ -512,7 +512,8 @@ class Reconstruction:
     def refine(self):
         """Split the surface cells with the largest accumulated image-loss
         gradient (``refine_fraction`` of them), carry the parameters over and
-        restart Adam on the new parameters (its moments do not transfer)."""
+        restart Adam on the new parameters (its moments do not transfer).
+        Returns the number of cells split."""
         cfg = self.cfg
         tree = self.shape.cells()
         corners = tree.topology["leaf_corners"]
@@ -529,6 +530,7 @@ class Reconstruction:
         self._new_optimizer()
         self.err_acc = None
         self._tri_cache = None
+        return k
 
     def _new_optimizer(self):
         cfg = self.cfg
@@ -571,7 +573,10 @@ class Reconstruction:
         bar = Progress(cfg.iters, self.start) if progress else None
         for it in range(self.start, cfg.iters):
             if it in cfg.refine_at:
-                self.refine()
+                n_split = self.refine()
+                if progress:
+                    print(f"\n[fit] iteration {it}: split {n_split} surface cells; the octree has "
+                          f"{self.shape.octree.n_leaves} leaves", file=sys.stderr, flush=True)
             try:
                 loss = self.step(it)
             except RuntimeError as e:
