@@ -843,7 +843,7 @@ def _extract(tree: Octree, inp: dict, training: bool, stats, grad_func=None, qef
     case_r = dr.select(invert, 255 - case_s, case_s)
     nvc = dr.gather(U, T["nv"], case_r)
     vbase = dr.prefix_sum(nvc)
-    leaf_to_surf = dr.empty(U, tree.n_leaves)
+    leaf_to_surf = dr.full(U, _NONE, tree.n_leaves)
     dr.scatter(leaf_to_surf, dr.arange(U, n_surf), surf)
     alpha_s, beta_s, gamma_s = (_compact(inp[name], k, surf)
                                 for name, k in (("alpha", 8), ("beta", 12), ("gamma", 1)))
@@ -868,7 +868,13 @@ def _extract(tree: Octree, inp: dict, training: bool, stats, grad_func=None, qef
     R = D["rows"]
     sa = dr.gather(Float, s_d, R["a"]) < 0
     sb = dr.gather(Float, s_d, R["b"]) < 0
-    rows = dr.compress(sa != sb)
+    # A leaf around a sign-changing minimal edge is a surface leaf by the
+    # constraints; a row where that fails (float underflow of a constrained
+    # value to -0) is dropped rather than read out of bounds.
+    ok = sa != sb
+    for i in range(4):
+        ok &= dr.gather(U, leaf_to_surf, R["leaf"][i]) != _NONE
+    rows = dr.compress(ok)
     n_quads = dr.width(rows)
     if stats is not None:
         stats.update(surface_leaves=n_surf, dual_vertices=n_dual, quads=n_quads)
