@@ -258,3 +258,28 @@ def test_split_backward_of_the_refinement_window_equals_one_backward():
     assert np.abs(combined).max() > 0.1
     assert np.allclose(total, combined, atol=1e-5)
     assert not np.allclose(first, combined, atol=1e-3)  # the regulariser did contribute
+
+
+def test_refinement_with_the_sdf_loss_and_depth(tmp_path):
+    """After a refinement the SDF loss interpolates in the octree's leaves and
+    the sign regulariser runs over its edges; with depth on."""
+    cfg = small(iters=12, refine_at=(5,), refine_window=3, w_sdf=2000.0, snapshot_every=0)
+    rec = Reconstruction(SPOT, str(tmp_path / "r"), cfg)
+    rec.run(progress=False)
+    hist = np.asarray(rec.history)
+    assert rec.shape.octree is not None
+    after = hist[hist[:, 0] >= 5]
+    assert np.all(np.isfinite(after)) and np.all(after[:, 6] > 0) and np.all(after[:, 5] > 0)
+    # the octree SDF loss matches a direct evaluation of the constrained field
+    tree = rec.shape.octree
+    pick = np.arange(50)
+    got = rec._octree_trilinear(tree, rec.shape.sdf, pick).numpy()
+    s, _ = tree.constrained(rec.shape.sdf)
+    s = s.numpy()
+    leaf = tree.locate(rec.sdf_pts[pick])
+    u = (rec.sdf_pts[pick] - tree.leaf_min[leaf]) / tree.leaf_sizes[leaf]
+    want = np.zeros(len(pick))
+    for c in range(8):
+        o = np.array([c & 1, (c >> 1) & 1, (c >> 2) & 1])
+        want += np.prod(np.where(o == 1, u, 1 - u), axis=1) * s[tree.topology["leaf_corners"][leaf, c]]
+    assert np.allclose(got, want, atol=1e-5)
