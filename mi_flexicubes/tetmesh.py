@@ -149,6 +149,64 @@ class FlexiCubesTetMesh:
     def write_msh(self, path) -> None:
         write_msh(path, *self.numpy())
 
+    def signed_volumes(self) -> mi.Float:
+        """(T,) ``mi.Float``: the signed volume of each tet (positive: oriented)."""
+        return _volumes(dr.detach(self.vertices), self.tets)
+
+    def untangle(self, iterations: int = 300, target: float = 0.01) -> "FlexiCubesTetMesh":
+        r"""A copy whose interior vertices move until inverted tets turn positive.
+
+        Deformation can carry inside grid vertices past the surface, and a tet
+        mesh bounded by the surface cannot use them with positive volume
+        (docs/tetmesh.md). This moves only interior vertices (the surface and
+        its vertices stay exactly as extracted): a normalised ascent step of
+        :math:`\sum_t \max(0, 	au - V_t)` per vertex, at most ``iterations``
+        steps of 1 % of the mean tet size, :math:`	au` = ``target`` times the
+        mean tet volume. Gradients pass through the moved vertices as through
+        the original ones (the displacement is treated as a constant).
+        Tets that stay inverted are those no interior move can fix; count
+        them with ``(tm.signed_volumes() <= 0)``.
+        """
+        if not isinstance(iterations, int) or iterations < 0:
+            raise ValueError(f"iterations: expected an integer >= 0, got {iterations!r}")
+        if not isinstance(target, (int, float)) or not target >= 0:
+            raise ValueError(f"target: expected a number >= 0, got {target!r}")
+        if self.num_tets == 0:
+            return self
+        U = mi.UInt32
+        v = mi.Point3f(dr.detach(self.vertices))
+        tets = self.tets
+        idx = [tets.x, tets.y, tets.z, tets.w]
+        vol = _volumes(v, tets)
+        mean_vol = float(dr.mean(dr.abs(vol))[0])
+        h = 0.01 * (6.0 * mean_vol) ** (1.0 / 3.0)
+        tau = target * mean_vol
+        interior = dr.arange(U, self.num_vertices) >= self.num_surface_vertices
+        for it in range(iterations):
+            if it % 10 == 0 and not dr.any(vol <= 0)[0]:
+                break
+            act = vol < tau
+            P = [dr.gather(mi.Point3f, v, i) for i in idx]
+            gb = dr.cross(P[2] - P[0], P[3] - P[0])
+            gc = dr.cross(P[3] - P[0], P[1] - P[0])
+            gd = dr.cross(P[1] - P[0], P[2] - P[0])
+            grads = [-(gb + gc + gd), gb, gc, gd]
+            acc = dr.zeros(mi.Vector3f, self.num_vertices)
+            for i, g in zip(idx, grads):
+                dr.scatter_reduce(dr.ReduceOp.Add, acc, mi.Vector3f(g), i, act)
+            n = dr.norm(acc)
+            step = dr.select(interior & (n > 0), acc / dr.maximum(n, 1e-30), 0.0) * h
+            v = mi.Point3f(v + step)
+            vol = _volumes(v, tets)
+        moved = self.vertices + mi.Vector3f(v - dr.detach(self.vertices))
+        return FlexiCubesTetMesh(vertices=mi.Point3f(moved), tets=tets,
+                                 num_surface_vertices=self.num_surface_vertices, surface=self.surface)
+
+
+def _volumes(v, tets):
+    a, b, c, d = (dr.gather(mi.Point3f, v, i) for i in (tets.x, tets.y, tets.z, tets.w))
+    return dr.dot(b - a, dr.cross(c - a, d - a)) / 6.0
+
 
 def _concat_points(parts):
     """Differentiable concatenation of Point3f arrays."""

@@ -154,3 +154,33 @@ def test_tet_arguments():
         fc.extract(s, tetmesh=True, grad_func=lambda p: mi.Vector3f(p))
     empty = fc.extract(np.ones(fc.n_vertices, np.float32), tetmesh=True)
     assert empty.num_tets == 0 and empty.numpy()[1].shape == (0, 4)
+
+
+def test_untangle_moves_interior_vertices_only():
+    """Deformation can move inside grid vertices past the surface; untangle()
+    moves interior vertices until most inverted tets are positive, leaving
+    the surface, the connectivity and the total volume as they were."""
+    inverted_before = inverted_after = 0
+    for seed in range(3):
+        r, s = _field(12, seed, "spheres")
+        fc = mf.FlexiCubes(r)
+        rng = np.random.default_rng(seed)
+        d = mi.Float(rng.normal(0, 0.4, 3 * fc.n_vertices).astype(np.float32))
+        dr.enable_grad(d)
+        tm = fc.extract(s, tetmesh=True, deform=d)
+        tu = tm.untangle()
+        v0, t0 = tm.numpy()
+        v1, t1 = tu.numpy()
+        ns = tm.num_surface_vertices
+        assert np.array_equal(t0, t1) and np.array_equal(v0[:ns], v1[:ns])
+        vol0, vol1 = tm.signed_volumes().numpy(), tu.signed_volumes().numpy()
+        assert vol1.sum() == pytest.approx(vol0.sum(), rel=1e-4)
+        inverted_before += int(np.sum(vol0 <= 0))
+        inverted_after += int(np.sum(vol1 <= 0))
+        # gradients still reach the deformation through the moved vertices
+        dr.backward(dr.sum(dr.squared_norm(tu.vertices)))
+        assert np.abs(dr.grad(d).numpy()).max() > 0
+    assert inverted_before > 20
+    assert inverted_after <= 0.25 * inverted_before
+    with pytest.raises(ValueError, match="iterations"):
+        tm.untangle(iterations=-1)
