@@ -153,7 +153,7 @@ class FlexiCubesTetMesh:
         """(T,) ``mi.Float``: the signed volume of each tet (positive: oriented)."""
         return _volumes(dr.detach(self.vertices), self.tets)
 
-    def untangle(self, iterations: int = 300, target: float = 0.01) -> "FlexiCubesTetMesh":
+    def untangle(self, iterations: int = 1000, target: float = 0.01) -> "FlexiCubesTetMesh":
         r"""A copy whose interior vertices move until inverted tets turn positive.
 
         Deformation can carry inside grid vertices past the surface, and a tet
