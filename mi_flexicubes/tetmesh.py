@@ -160,8 +160,8 @@ class FlexiCubesTetMesh:
         mesh bounded by the surface cannot use them with positive volume
         (docs/tetmesh.md). This moves only interior vertices (the surface and
         its vertices stay exactly as extracted): a normalised ascent step of
-        :math:`\sum_t \max(0, 	au - V_t)` per vertex, at most ``iterations``
-        steps of 1 % of the mean tet size, :math:`	au` = ``target`` times the
+        :math:`\sum_t \max(0, \tau - V_t)` per vertex, at most ``iterations``
+        steps of 1 % of the mean tet size, :math:`\tau` = ``target`` times the
         mean tet volume. Gradients pass through the moved vertices as through
         the original ones (the displacement is treated as a constant).
         Tets that stay inverted are those no interior move can fix; count
