@@ -431,23 +431,14 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
     # Counter-clockwise about +a: cubes at (du, dv) = (-1,-1), (0,-1), (0,0), (-1,0).
     qcubes = [cube2 - su - sv, cube2 - sv, cube2, cube2 - su]
     local = [3, 2, 0, 1]
-    qv, qg = [], []
+    qv, qs = [], []
     for i in range(4):
         sq = s2 if i == 2 else dr.gather(UInt32, cube_to_surf, qcubes[i])
         cq = dr.gather(UInt32, case_r, sq)
         shift = 2 * (4 * a2 + local[i])
         qv.append(dr.gather(UInt32, vbase, sq) + ((dr.gather(UInt32, T["vert"], cq) >> shift) & 3))
-        if gamma_s is not None and grad_func is None:
-            qg.append(_activate_gamma(_gather_var(Float, gamma_s, sq), ws))
-    r0, r2 = qv[0], qv[2]
-    r1 = dr.select(flip, qv[3], qv[1])
-    r3 = dr.select(flip, qv[1], qv[3])
-    if grad_func is not None:
-        g_main, g_anti = qef_split_scores(verts, (r0, r1, r2, r3), grad_func)
-    elif qg:
-        g_main, g_anti = qg[0] * qg[2], qg[1] * qg[3]
-    else:
-        g_main = g_anti = Float(1)
+        qs.append(sq)
+    (r0, r1, r2, r3), g_main, g_anti = orient_quads(qv, qs, flip, verts, gamma_s, ws, grad_func)
     # On a tie take the diagonal kaolin takes, so both give the same mesh.
     tie_anti = flip ^ (a2 == 1)
     if apex_split:
@@ -476,6 +467,26 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
 
     return triangulate(verts, feats, l_dev, (r0, r1, r2, r3), g_main, g_anti, tie_anti, training,
                        n_dual, keep=keep, timer=timer)
+
+
+def orient_quads(qv, qs, flip, verts, gamma_s, weight_scale, grad_func):
+    """Quads from the dual vertices ``qv`` of the 4 cells around each edge
+    (counter-clockwise about it; ``qs`` their surface-cell indices), reversed
+    where ``flip`` (the edge's lower end outside), and the weights of their two
+    diagonals: QEF split scores with ``grad_func``, else the products of the
+    cells' activated gamma (1 without gamma).
+
+    Returns ``((r0, r1, r2, r3), g_main, g_anti)``."""
+    r0, r2 = qv[0], qv[2]
+    r1 = dr.select(flip, qv[3], qv[1])
+    r3 = dr.select(flip, qv[1], qv[3])
+    R4 = (r0, r1, r2, r3)
+    if grad_func is not None:
+        return (R4, *qef_split_scores(verts, R4, grad_func))
+    if gamma_s is None:
+        return R4, mi.Float(1), mi.Float(1)
+    g = [_activate_gamma(_gather_var(mi.Float, gamma_s, sq), weight_scale) for sq in qs]
+    return R4, g[0] * g[2], g[1] * g[3]
 
 
 def qef_split_scores(verts, R4, grad_func):

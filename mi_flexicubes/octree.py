@@ -74,8 +74,7 @@ import mitsuba as mi
 import numpy as np
 
 from . import tables
-from .extract import (_activate_gamma, _compact, _Corners, _gather_var, _tables, dual_vertices, qef_split_scores,
-                      triangulate)
+from .extract import _compact, _Corners, _tables, dual_vertices, orient_quads, triangulate
 from .inputs import as_flat
 from .mesh import FlexiCubesMesh
 from .variant import select_variant
@@ -888,7 +887,7 @@ def _extract(tree: Octree, inp: dict, training: bool, stats, grad_func=None, qef
     # the vertex of a paired coarse leaf for fine crossings inside its paired face
     in_face = dr.select(paired, vbase + dr.gather(U, paired_table, (case_r * 6 + face) * 4 + chosen_j), _NONE)
     in_face_code = 12 + 12 * face
-    qv, qg = [], []
+    qv, qs = [], []
     for i in range(4):
         leaf = dr.gather(U, R["leaf"][i], rows)
         sq = dr.gather(U, leaf_to_surf, leaf)
@@ -899,17 +898,8 @@ def _extract(tree: Octree, inp: dict, training: bool, stats, grad_func=None, qef
         override = dr.gather(U, in_face, sq)
         use = (override != _NONE) & (code >= fc) & (code < fc + 12)
         qv.append(dr.select(use, override, vq))
-        if gamma_s is not None:
-            qg.append(_activate_gamma(_gather_var(Float, gamma_s, sq), ws))
-    r0, r2 = qv[0], qv[2]
-    r1 = dr.select(flip, qv[3], qv[1])
-    r3 = dr.select(flip, qv[1], qv[3])
-    if grad_func is not None:
-        g_main, g_anti = qef_split_scores(verts, (r0, r1, r2, r3), grad_func)
-    elif qg:
-        g_main, g_anti = qg[0] * qg[2], qg[1] * qg[3]
-    else:
-        g_main = g_anti = Float(1)
+        qs.append(sq)
+    R4, g_main, g_anti = orient_quads(qv, qs, flip, verts, gamma_s, ws, grad_func)
     tie_anti = flip ^ (axis == 1)
-    return triangulate(verts, feats, l_dev, (r0, r1, r2, r3), g_main, g_anti, tie_anti, training, n_dual,
+    return triangulate(verts, feats, l_dev, R4, g_main, g_anti, tie_anti, training, n_dual,
                        drop_degenerate=True)
