@@ -136,6 +136,13 @@ def _oct_table():
     return _OCT_TABLE[key]
 
 
+def _corner_weights(u) -> np.ndarray:
+    """(n, 8) trilinear weights of the cube corners (order of
+    :data:`tables.CORNER_OFFSETS`) at local coordinates ``u`` (n, 3) in [0, 1]."""
+    o = tables.CORNER_OFFSETS[None]  # (1, 8, 3)
+    return np.prod(np.where(o == 1, u[:, None, :], 1.0 - u[:, None, :]), axis=2)
+
+
 def _gather3(src, index, active=True):
     """Point3f gathered per coordinate from a Point3f of arrays."""
     return mi.Point3f(*[dr.gather(mi.Float, src[a], index, active) for a in range(3)])
@@ -302,11 +309,7 @@ class Octree:
         ids = np.nonzero(cand)[0]
         pts = lo[ids, None, :] + t[None] * size[ids, None, :]
         vals = np.asarray(fn(pts.reshape(-1, 3)), np.float64).reshape(len(ids), 27)
-        pred = np.zeros_like(vals)
-        for c in range(8):
-            o = tables.CORNER_OFFSETS[c]
-            w = np.prod(np.where(o[None] == 1, t, 1.0 - t), axis=1)
-            pred += w[None] * corner[ids, c][:, None]
+        pred = corner[ids] @ _corner_weights(t).T  # (leaves, 27)
         near = np.min(np.abs(vals), axis=1) < diag[ids]
         err = np.max(np.abs(vals - pred), axis=1) / size[ids].min(axis=1)
         mask = np.zeros(self.n_leaves, bool)
@@ -535,13 +538,9 @@ class Octree:
         leaf = self.locate(x)
         u = np.clip((x - self.leaf_min[leaf]) / self.leaf_sizes[leaf], 0.0, 1.0)
         lc = self.topology["leaf_corners"][leaf]
-        corners, weights = [], []
-        for c in range(8):
-            o = tables.CORNER_OFFSETS[c]
-            w = np.prod(np.where(o[None] == 1, u, 1.0 - u), axis=1)
-            corners.append(mi.UInt32(lc[:, c].astype(np.uint32)))
-            weights.append(mi.Float(w.astype(np.float32)))
-        return corners, weights
+        w = _corner_weights(u)
+        return ([mi.UInt32(lc[:, c].astype(np.uint32)) for c in range(8)],
+                [mi.Float(w[:, c].astype(np.float32)) for c in range(8)])
 
     # ---- extraction
     def extract(self, sdf, *, alpha=None, beta=None, gamma=None, deform=None, features=None,
