@@ -189,32 +189,32 @@ def render_references(vertices, faces, poses, size, fov, out_dir, spp=64):
 
 # -- losses -------------------------------------------------------------------
 
-def sign_regularizer(fc, sdf, octree=None):
+def sign_regularizer(fc, sdf, octree=None, s_constrained=None):
     """Mean BCE over grid edges whose ends differ in sign (see module docstring);
-    over the octree's minimal edges (constrained SDF) where ``octree`` is given."""
+    over the octree's minimal edges where ``octree`` is given, on its
+    constrained SDF (``s_constrained`` when already computed)."""
     if octree is not None:
-        s, _ = octree.constrained(sdf)
+        s = octree.constrained(sdf)[0] if s_constrained is None else s_constrained
         ea, eb = octree.edges
-        a, b = dr.gather(mi.Float, s, ea), dr.gather(mi.Float, s, eb)
-        change = (a < 0) != (b < 0)
-        bce = _bce_logits(a, dr.select(b > 0, 1.0, 0.0)) + _bce_logits(b, dr.select(a > 0, 1.0, 0.0))
-        return dr.sum(dr.select(change, bce, 0.0)) / dr.maximum(dr.sum(dr.select(change, 1.0, 0.0)), 1.0)
+        total, count = _sign_change_bce(dr.gather(mi.Float, s, ea), dr.gather(mi.Float, s, eb))
+        return total / dr.maximum(count, 1.0)
     g = fc.grid
-    nv = g.n_vertices
-    idx = dr.arange(mi.UInt32, nv)
-    ix, iy, iz = vertex_coords(g, idx)
+    idx = dr.arange(mi.UInt32, g.n_vertices)
     total, count = mi.Float(0), mi.Float(0)
-    a = sdf
-    for axis, (coord, stride) in enumerate(zip((ix, iy, iz), g.vertex_strides)):
+    for axis, (coord, stride) in enumerate(zip(vertex_coords(g, idx), g.vertex_strides)):
         valid = coord < g.res[axis]
-        b = dr.gather(mi.Float, sdf, idx + stride, valid)
-        change = valid & ((a < 0) != (b < 0))
-        za = dr.select(b > 0, 1.0, 0.0)
-        zb = dr.select(a > 0, 1.0, 0.0)
-        bce = _bce_logits(a, za) + _bce_logits(b, zb)
-        total += dr.sum(dr.select(change, bce, 0.0))
-        count += dr.sum(dr.select(change, 1.0, 0.0))
+        t, c = _sign_change_bce(sdf, dr.gather(mi.Float, sdf, idx + stride, valid), valid)
+        total += t
+        count += c
     return total / dr.maximum(count, 1.0)
+
+
+def _sign_change_bce(a, b, valid=True):
+    """``(sum, count)`` over edges ``(a, b)`` whose ends differ in sign of
+    each end's BCE against the other end's sign."""
+    change = valid & ((a < 0) != (b < 0))
+    bce = _bce_logits(a, dr.select(b > 0, 1.0, 0.0)) + _bce_logits(b, dr.select(a > 0, 1.0, 0.0))
+    return dr.sum(dr.select(change, bce, 0.0)), dr.sum(dr.select(change, 1.0, 0.0))
 
 
 def _bce_logits(x, z):
@@ -477,7 +477,9 @@ class Reconstruction:
         w_sign = dr.opaque(mi.Float, cfg.w_sign_start - (cfg.w_sign_start - cfg.w_sign_end)
                            * min(1.0, 4.0 * it / max(cfg.iters, 1)))
         l_dev = dr.sum(result.l_dev) / dr.opaque(mi.Float, max(dr.width(result.l_dev), 1))
-        l_sign = sign_regularizer(self.shape.fc, sdf, octree)
+        # the octree's constrained SDF, once for the sign regulariser and the SDF loss
+        s_c = None if octree is None else octree.constrained(sdf)[0]
+        l_sign = sign_regularizer(self.shape.fc, sdf, octree, s_c)
         l_w = sum(dr.mean(dr.square(self.opt[f"object.{k}"])) for k in ("alpha", "beta", "gamma"))
         reg = cfg.w_dev * l_dev + w_sign * l_sign + cfg.w_weights * l_w
         l_sdf = 0.0
@@ -487,7 +489,7 @@ class Reconstruction:
                 p = mi.Point3f(*self.sdf_pts[pick].T.astype(np.float32))
                 pred = trilinear(self.shape.fc, sdf, p)
             else:
-                pred = self._octree_trilinear(octree, sdf, pick)
+                pred = self._octree_trilinear(octree, s_c, pick)
             ls = dr.mean(dr.square(pred - mi.Float(self.sdf_vals[pick])))
             reg = reg + cfg.w_sdf * ls
             l_sdf = float(ls[0])
@@ -540,11 +542,11 @@ class Reconstruction:
             self.opt[k] = self.params[k]
         self.opt.set_learning_rate({"object.sdf": cfg.lr_sdf, "object.deform": cfg.lr_deform})
 
-    def _octree_trilinear(self, octree, sdf, pick):
+    def _octree_trilinear(self, octree, s, pick):
+        """The octree's constrained SDF ``s`` interpolated at the SDF-loss points ``pick``."""
         if getattr(self, "_tri_cache", None) is None or self._tri_cache[0] is not octree:
             self._tri_cache = (octree, *octree.trilinear_weights(self.sdf_pts))
         _, corners, weights = self._tri_cache
-        s, _ = octree.constrained(sdf)
         idx = mi.UInt32(pick.astype(np.uint32))
         return sum((dr.gather(mi.Float, w, idx) * dr.gather(mi.Float, s, dr.gather(mi.UInt32, c, idx))
                     for c, w in zip(corners, weights)), mi.Float(0))

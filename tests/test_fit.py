@@ -273,8 +273,8 @@ def test_refinement_with_the_sdf_loss_and_depth(tmp_path):
     # the octree SDF loss matches a direct evaluation of the constrained field
     tree = rec.shape.octree
     pick = np.arange(50)
-    got = rec._octree_trilinear(tree, rec.shape.sdf, pick).numpy()
     s, _ = tree.constrained(rec.shape.sdf)
+    got = rec._octree_trilinear(tree, s, pick).numpy()
     s = s.numpy()
     leaf = tree.locate(rec.sdf_pts[pick])
     u = (rec.sdf_pts[pick] - tree.leaf_min[leaf]) / tree.leaf_sizes[leaf]
