@@ -61,3 +61,18 @@ def signed_volume(v, f):
     f = np.asarray(f)
     a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
     return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def assert_gradient_matches_central_differences(loss, arrays, name, grad, eps=1e-3, count=5):
+    """The ``count`` largest entries of ``grad`` (the gradient of ``loss`` with
+    respect to ``arrays[name]``) equal central differences of
+    ``loss(arrays) -> float`` within 2 % + 2e-3."""
+    idx = np.argsort(-np.abs(grad))[:count]
+    assert np.abs(grad[idx[0]]) > 1e-3
+    for i in idx:
+        lo = {k: v.copy() for k, v in arrays.items()}
+        hi = {k: v.copy() for k, v in arrays.items()}
+        lo[name][i] -= eps
+        hi[name][i] += eps
+        fd = (loss(hi) - loss(lo)) / (2 * eps)
+        assert abs(grad[i] - fd) <= 0.02 * abs(fd) + 2e-3, (name, i, grad[i], fd)

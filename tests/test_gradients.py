@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import mi_flexicubes as mf
+from helpers import assert_gradient_matches_central_differences
 
 R = 6
 NAMES = ["sdf", "alpha", "beta", "gamma", "deform", "features"]
@@ -44,16 +45,7 @@ def test_gradient_matches_finite_differences(name, training):
     dr.backward(loss)
     g = dr.grad(x[name]).numpy()
     assert np.all(np.isfinite(g))
-    idx = np.argsort(-np.abs(g))[:5]
-    assert np.abs(g[idx[0]]) > 1e-3
-    eps = 1e-3
-    for i in idx:
-        lo = {k: v.copy() for k, v in arrays.items()}
-        hi = {k: v.copy() for k, v in arrays.items()}
-        lo[name][i] -= eps
-        hi[name][i] += eps
-        fd = (_loss(fc, hi, training)[0][0] - _loss(fc, lo, training)[0][0]) / (2 * eps)
-        assert abs(g[i] - fd) <= 0.02 * abs(fd) + 2e-3, (name, i, g[i], fd)
+    assert_gradient_matches_central_differences(lambda a: _loss(fc, a, training)[0][0], arrays, name, g)
 
 
 def test_gamma_has_no_gradient_in_inference_but_in_training():

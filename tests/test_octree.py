@@ -7,7 +7,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import mi_flexicubes as mf
-from helpers import compare_meshes, is_closed_manifold, match_vertices, signed_volume
+from helpers import (assert_gradient_matches_central_differences, compare_meshes, is_closed_manifold,
+                     match_vertices, signed_volume)
 from mi_flexicubes.metrics import manifold_defects
 from mi_flexicubes.octree import Octree
 
@@ -157,16 +158,7 @@ def test_octree_gradients_match_finite_differences(name):
     if name in ("sdf", "deform", "features"):  # constrained entries get no gradient
         per_vertex = np.abs(g.reshape(tree.n_vertices, -1)).sum(1)
         assert np.all(per_vertex[tree.hanging] == 0)
-    idx = np.argsort(-np.abs(g))[:5]
-    assert np.abs(g[idx[0]]) > 1e-3
-    eps = 1e-3
-    for i in idx:
-        lo = {k: v.copy() for k, v in arrays.items()}
-        hi = {k: v.copy() for k, v in arrays.items()}
-        lo[name][i] -= eps
-        hi[name][i] += eps
-        fd = (_loss(tree, hi)[0][0] - _loss(tree, lo)[0][0]) / (2 * eps)
-        assert abs(g[i] - fd) <= 0.02 * abs(fd) + 2e-3, (name, i, g[i], fd)
+    assert_gradient_matches_central_differences(lambda a: _loss(tree, a)[0][0], arrays, name, g)
 
 
 def test_transfer_keeps_a_linear_field_and_the_weights():
