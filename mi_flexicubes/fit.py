@@ -334,6 +334,7 @@ class Reconstruction:
         self.keys = [f"object.{k}" for k in PARAMS]
         self._new_optimizer()
         self.err_acc = None
+        self._tri_cache = None  # (octree, corners, weights) of the SDF-loss points
         self.ref_mask_t = [mi.Float(m.ravel()) for m in self.ref_mask]
         self.ref_depth_t = None if self.ref_depth is None else [mi.Float(d.ravel()) for d in self.ref_depth]
         self.start, self.history, self.snapshots = 0, [], []
@@ -531,7 +532,6 @@ class Reconstruction:
         self.shape.refine(mask)
         self._new_optimizer()
         self.err_acc = None
-        self._tri_cache = None
         return k
 
     def _new_optimizer(self):
@@ -544,7 +544,7 @@ class Reconstruction:
 
     def _octree_trilinear(self, octree, s, pick):
         """The octree's constrained SDF ``s`` interpolated at the SDF-loss points ``pick``."""
-        if getattr(self, "_tri_cache", None) is None or self._tri_cache[0] is not octree:
+        if self._tri_cache is None or self._tri_cache[0] is not octree:
             self._tri_cache = (octree, *octree.trilinear_weights(self.sdf_pts))
         _, corners, weights = self._tri_cache
         idx = mi.UInt32(pick.astype(np.uint32))

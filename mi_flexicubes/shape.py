@@ -174,6 +174,7 @@ def shape_class():
                 self.result = None
                 #: the adaptive octree once refined (None: the uniform grid)
                 self.octree = None
+                self._uniform_tree = None  # cells() of the grid, built when asked
                 self.extract()
 
             def extract(self, training: bool | None = None):
@@ -190,7 +191,7 @@ def shape_class():
                 (for the uniform grid, the unrefined octree with the same numbering)."""
                 if self.octree is not None:
                     return self.octree
-                if getattr(self, "_uniform_tree", None) is None:
+                if self._uniform_tree is None:
                     g = self.fc.grid
                     self._uniform_tree = Octree.uniform(g.res, (tuple(g.bbox_min), tuple(g.bbox_max)))
                 return self._uniform_tree
