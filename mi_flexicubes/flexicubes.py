@@ -30,7 +30,7 @@ import mitsuba as mi
 
 from .extract import extract_surface, grid_position, vertex_coords
 from .grid import Grid
-from .inputs import as_flat, feature_channels
+from .inputs import as_flat, extraction_inputs
 from .mesh import FlexiCubesMesh
 from .variant import select_variant
 
@@ -123,35 +123,28 @@ class FlexiCubes:
         check_options(weight_scale, qef_reg_scale, grad_func, training)
         if tetmesh and (grad_func is not None or features is not None):
             raise ValueError("tetmesh: tetrahedral output takes neither grad_func nor features")
-        inp = dict(
-            sdf=as_flat("sdf", sdf, nv, 1, vs, check_finite=True),
-            alpha=None if alpha is None else as_flat("alpha", alpha, nc, 8, cs),
-            beta=None if beta is None else as_flat("beta", beta, nc, 12, cs),
-            gamma=None if gamma is None else as_flat("gamma", gamma, nc, 1, cs),
-            deform=None if deform is None else as_flat("deform", deform, nv, 3, vs),
-            features=None, n_features=0, weight_scale=float(weight_scale),
-        )
-        if features is not None:
-            nf = feature_channels("features", features, nv, vs)
-            inp["features"] = as_flat("features", features, nv, nf, vs)
-            inp["n_features"] = nf
+        inp = extraction_inputs(nv, nc, vs, cs, sdf=sdf, alpha=alpha, beta=beta, gamma=gamma, deform=deform,
+                                features=features, weight_scale=weight_scale)
         if tetmesh:
             from .tetmesh import FlexiCubesTetMesh, extract_tets
 
             tet, out = extract_tets(g, inp, training=training)
-            surface = FlexiCubesMesh(vertices=out["vertices"], faces=out["faces"], l_dev=out["l_dev"],
-                                     features=None, num_dual_vertices=out["n_dual"])
+            surface = result_mesh(out, False)
             if tet is None:
                 return FlexiCubesTetMesh(vertices=mi.Point3f(), tets=mi.Vector4u(), num_surface_vertices=0,
                                          surface=surface)
             return FlexiCubesTetMesh(surface=surface, **tet)
         out = extract_surface(g, inp, training=training, grad_func=grad_func,
                               qef_reg_scale=float(qef_reg_scale))
-        feats = None
-        if features is not None:
-            feats = _interleave(out["features"], dr.width(out["vertices"]))
-        return FlexiCubesMesh(vertices=out["vertices"], faces=out["faces"], l_dev=out["l_dev"],
-                              features=feats, num_dual_vertices=out["n_dual"])
+        return result_mesh(out, features is not None)
+
+
+def result_mesh(out: dict, with_features: bool) -> FlexiCubesMesh:
+    """The :class:`FlexiCubesMesh` of an extraction's output dict (features
+    interleaved into a (V, C) tensor when they were given)."""
+    feats = _interleave(out["features"], dr.width(out["vertices"])) if with_features else None
+    return FlexiCubesMesh(vertices=out["vertices"], faces=out["faces"], l_dev=out["l_dev"],
+                          features=feats, num_dual_vertices=out["n_dual"])
 
 
 def check_options(weight_scale, qef_reg_scale, grad_func, training) -> None:

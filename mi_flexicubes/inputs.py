@@ -93,3 +93,25 @@ def feature_channels(name: str, value, n: int, grid_shape: tuple) -> int:
     if dr.is_array_v(value) and dr.depth_v(value) == 2 and dr.size_v(value) == 3:
         return 3
     raise ValueError(f"{name}: expected mi.TensorXf, mi.Float, a 3-vector or numpy, got {type(value).__name__}")
+
+
+def extraction_inputs(n_vertices: int, n_cells: int, vertex_shape, cell_shape, *, sdf, alpha=None, beta=None,
+                      gamma=None, deform=None, features=None, weight_scale: float = 0.99) -> dict:
+    """The checked, flat inputs of an extraction (``vertex_shape`` /
+    ``cell_shape``: the grid layouts also accepted, None where there is none):
+    ``sdf``, ``alpha``, ``beta``, ``gamma``, ``deform``, ``features`` (flat
+    ``mi.Float`` or None), ``n_features`` and ``weight_scale``."""
+    nv, nc, vs, cs = n_vertices, n_cells, vertex_shape, cell_shape
+    inp = dict(
+        sdf=as_flat("sdf", sdf, nv, 1, vs, check_finite=True),
+        alpha=None if alpha is None else as_flat("alpha", alpha, nc, 8, cs),
+        beta=None if beta is None else as_flat("beta", beta, nc, 12, cs),
+        gamma=None if gamma is None else as_flat("gamma", gamma, nc, 1, cs),
+        deform=None if deform is None else as_flat("deform", deform, nv, 3, vs),
+        features=None, n_features=0, weight_scale=float(weight_scale),
+    )
+    if features is not None:
+        nf = feature_channels("features", features, nv, vs)
+        inp["features"] = as_flat("features", features, nv, nf, vs)
+        inp["n_features"] = nf
+    return inp

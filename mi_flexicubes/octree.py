@@ -75,7 +75,7 @@ import numpy as np
 
 from . import tables
 from .extract import _compact, _Corners, _tables, dual_vertices, orient_quads, triangulate
-from .inputs import as_flat
+from .inputs import extraction_inputs
 from .mesh import FlexiCubesMesh
 from .variant import select_variant
 
@@ -566,27 +566,13 @@ class Octree:
         Returns:
             :class:`~mi_flexicubes.mesh.FlexiCubesMesh`.
         """
-        from .flexicubes import _interleave, check_options
-        from .inputs import feature_channels
+        from .flexicubes import check_options, result_mesh
 
         check_options(weight_scale, qef_reg_scale, grad_func, training)
-        nv, nl = self.n_vertices, self.n_leaves
-        inp = dict(sdf=as_flat("sdf", sdf, nv, 1, None, check_finite=True),
-                   alpha=None if alpha is None else as_flat("alpha", alpha, nl, 8, None),
-                   beta=None if beta is None else as_flat("beta", beta, nl, 12, None),
-                   gamma=None if gamma is None else as_flat("gamma", gamma, nl, 1, None),
-                   deform=None if deform is None else as_flat("deform", deform, nv, 3, None),
-                   features=None, n_features=0, weight_scale=float(weight_scale))
-        if features is not None:
-            nf = feature_channels("features", features, nv, None)
-            inp["features"] = as_flat("features", features, nv, nf, None)
-            inp["n_features"] = nf
+        inp = extraction_inputs(self.n_vertices, self.n_leaves, None, None, sdf=sdf, alpha=alpha, beta=beta,
+                                gamma=gamma, deform=deform, features=features, weight_scale=weight_scale)
         out = _extract(self, inp, training, stats, grad_func, float(qef_reg_scale))
-        feats = None
-        if features is not None:
-            feats = _interleave(out["features"], dr.width(out["vertices"]))
-        return FlexiCubesMesh(vertices=out["vertices"], faces=out["faces"], l_dev=out["l_dev"],
-                              features=feats, num_dual_vertices=out["n_dual"])
+        return result_mesh(out, features is not None)
 
 
 def _build_topology(tree: Octree) -> dict:
