@@ -25,10 +25,8 @@ import sys
 import tempfile
 import time
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-SHARED = os.path.join(os.path.dirname(ROOT), "shared", "meshes")
-BUNDLED = os.path.join(ROOT, "tests", "data", "meshes")
+from _bench_meshes import BUNDLED, SHARED, mesh_path  # noqa: E402
 PAPER = dict(cd=4.87e-5, f1=0.70, ecd=0.71e-2, ef1=0.43, sa_lt_10deg_pct=1.97)
 
 
@@ -142,11 +140,6 @@ def _mesh_list(names):
     return ["spot"]
 
 
-def _mesh_path(name):
-    path = os.path.join(SHARED, name + ".obj")
-    return path if os.path.isfile(path) else os.path.join(BUNDLED, name + ".obj")
-
-
 def calibration(names, write_section):
     """Each normalised reference against itself with independent samples."""
     from mi_flexicubes.fit import load_reference_mesh
@@ -154,7 +147,7 @@ def calibration(names, write_section):
 
     rows = []
     for name in _mesh_list(names):
-        v, f, _, _ = load_reference_mesh(_mesh_path(name))
+        v, f, _, _ = load_reference_mesh(mesh_path(name))
         m = mesh_metrics(v, f, v, f)
         print(name, json.dumps(m), flush=True)
         fmt = lambda x, p: "-" if x is None else f"{x:.{p}}"  # noqa: E731
@@ -236,7 +229,7 @@ def main():
     rows = []
     results = {}
     for name in meshes:
-        path = _mesh_path(name)
+        path = mesh_path(name)
         for w_sdf in ([0.0, 2000.0] if (a.sdf_loss is None or name in a.sdf_loss) else [0.0]):
             r = quality(path, a.iters, w_sdf)
             m = r["metrics"]

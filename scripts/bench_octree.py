@@ -27,18 +27,8 @@ import statistics
 import sys
 import time
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-SHARED = os.path.join(os.path.dirname(ROOT), "shared", "meshes")
-BUNDLED = os.path.join(ROOT, "tests", "data", "meshes")
-
-
-def _mesh_path(name):
-    for d in (SHARED, BUNDLED):
-        p = os.path.join(d, name + ".obj")
-        if os.path.isfile(p):
-            return p
-    return None
+from _bench_meshes import BUNDLED, SHARED, mesh_path  # noqa: E402
 
 
 def _timed(fn, repeats=3):
@@ -81,8 +71,8 @@ def run(names, tols, fine):
 
     rows = []
     for name in names:
-        path = _mesh_path(name)
-        if path is None:
+        path = mesh_path(name)
+        if not os.path.isfile(path):
             print(f"[bench_octree] {name}: not found in {SHARED} or {BUNDLED}; skipped")
             continue
         ref = load_reference_mesh(path)
