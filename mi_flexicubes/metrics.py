@@ -121,15 +121,17 @@ def manifold_defects(v, f, merge: bool = True) -> dict:
                 boundary_edges=int(np.sum(counts == 1)))
 
 
-def self_intersecting_edges(v, f) -> int:
-    """Number of edges that pierce a non-adjacent triangle (a lower bound)."""
+def self_intersections(v, f):
+    """Edges that pierce a non-adjacent triangle: ``(edges (k, 2, 3),
+    triangles (k, 3, 3))``, the positions of each piercing edge's ends and of
+    the triangle it pierces (a lower bound: one hit per edge)."""
     import mitsuba as mi
 
     from .render import mesh_shape
 
     v, f = _merge_by_position(v, f)
     if len(f) == 0:
-        return 0
+        return np.zeros((0, 2, 3)), np.zeros((0, 3, 3))
     e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
     scene = mi.load_dict({"type": "scene", "mesh": mesh_shape(v, f)})
     p0, p1 = v[e[:, 0]], v[e[:, 1]]
@@ -148,7 +150,13 @@ def self_intersecting_edges(v, f) -> int:
     prim = si.prim_index.numpy()
     tri = f[np.where(hit, prim, 0)]
     shares = np.any((tri == e[:, :1]) | (tri == e[:, 1:]), axis=1)
-    return int(np.sum(hit & ~shares))
+    k = hit & ~shares
+    return v[e[k]], v[tri[k]]
+
+
+def self_intersecting_edges(v, f) -> int:
+    """Number of edges that pierce a non-adjacent triangle (a lower bound)."""
+    return len(self_intersections(v, f)[0])
 
 
 def mesh_metrics(v, f, v_ref, f_ref, n_points: int = 100_000, tau: float = 0.003,

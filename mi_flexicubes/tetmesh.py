@@ -47,6 +47,7 @@ import mitsuba as mi
 import numpy as np
 
 from . import tables
+from . import untangle as _untangle
 from .extract import _gather_var, _sel3, _tables, cube_corner0, extract_surface, grid_position, vertex_coords
 
 _TET_TABLE: dict = {}
@@ -151,61 +152,61 @@ class FlexiCubesTetMesh:
 
     def signed_volumes(self) -> mi.Float:
         """(T,) ``mi.Float``: the signed volume of each tet (positive: oriented)."""
-        return _volumes(dr.detach(self.vertices), self.tets)
+        return _untangle.tet_volumes(dr.detach(self.vertices), self.tets)
 
-    def untangle(self, iterations: int = 1000, target: float = 0.01) -> "FlexiCubesTetMesh":
-        r"""A copy whose interior vertices move until inverted tets turn positive.
+    def untangle(self, iterations: int = 200, target: float = 0.01, max_move: float = 1.0,
+                 flips: bool = True, steiner: bool = True, rounds: int = 20) -> "FlexiCubesTetMesh":
+        r"""A copy in which tets that deformation inverted are made positive.
 
         Deformation can carry inside grid vertices past the surface, and a tet
-        mesh bounded by the surface cannot use them with positive volume
-        (docs/tetmesh.md). This moves only interior vertices (the surface and
-        its vertices stay exactly as extracted): a normalised ascent step of
-        :math:`\sum_t \max(0, \tau - V_t)` per vertex, at most ``iterations``
-        steps of 1 % of the mean tet size, :math:`\tau` = ``target`` times the
-        mean tet volume. Gradients pass through the moved vertices as through
-        the original ones (the displacement is treated as a constant).
-        Tets that stay inverted are those no interior move can fix; count
-        them with ``(tm.signed_volumes() <= 0)``.
+        mesh bounded by the surface cannot use them with positive volume.
+        Smoothing of interior vertices, 3-2 and 4-4 flips (``flips``) and edge
+        splits (``steiner``), alternated for at most ``rounds`` rounds around
+        the inverted tets (:mod:`mi_flexicubes.untangle` states them); the
+        surface's vertices and triangles stay exactly as extracted, the mesh
+        stays conforming with the same total volume, and away from the
+        inverted tets nothing changes. With every tet positive the result is
+        a valid tetrahedralisation of the inside.
+
+        Args:
+            iterations: smoothing steps per round (each 1 % of the mean tet size).
+            target: the volume smoothing aims for, times the mean tet volume.
+            max_move: how far a vertex may move, in mean tet edge lengths.
+            flips, steiner: enable edge removal and edge splits.
+            rounds: at most this many rounds of smoothing and flips or splits.
+
+        Gradients pass through the moved vertices as through the original
+        ones (the displacement is a constant; a new vertex is the midpoint of
+        its edge's differentiable ends); connectivity is discrete. Tets that
+        stay inverted (where the surface intersects itself no repair can
+        exist): ``tm.signed_volumes() <= 0``.
         """
-        if not isinstance(iterations, int) or iterations < 0:
-            raise ValueError(f"iterations: expected an integer >= 0, got {iterations!r}")
-        if not isinstance(target, (int, float)) or not target >= 0:
-            raise ValueError(f"target: expected a number >= 0, got {target!r}")
+        for name, val, lo in (("iterations", iterations, 0), ("rounds", rounds, 1)):
+            if not isinstance(val, int) or isinstance(val, bool) or val < lo:
+                raise ValueError(f"{name}: expected an integer >= {lo}, got {val!r}")
+        for name, val in (("target", target), ("max_move", max_move)):
+            if not isinstance(val, (int, float)) or isinstance(val, bool) or not val >= 0:
+                raise ValueError(f"{name}: expected a number >= 0, got {val!r}")
         if self.num_tets == 0:
             return self
-        U = mi.UInt32
-        v = mi.Point3f(dr.detach(self.vertices))
-        tets = self.tets
-        idx = [tets.x, tets.y, tets.z, tets.w]
-        vol = _volumes(v, tets)
-        mean_vol = float(dr.mean(dr.abs(vol))[0])
-        h = 0.01 * (6.0 * mean_vol) ** (1.0 / 3.0)
-        tau = target * mean_vol
-        interior = dr.arange(U, self.num_vertices) >= self.num_surface_vertices
-        for it in range(iterations):
-            if it % 10 == 0 and not dr.any(vol <= 0)[0]:
-                break
-            act = vol < tau
-            P = [dr.gather(mi.Point3f, v, i) for i in idx]
-            gb = dr.cross(P[2] - P[0], P[3] - P[0])
-            gc = dr.cross(P[3] - P[0], P[1] - P[0])
-            gd = dr.cross(P[1] - P[0], P[2] - P[0])
-            grads = [-(gb + gc + gd), gb, gc, gd]
-            acc = dr.zeros(mi.Vector3f, self.num_vertices)
-            for i, g in zip(idx, grads):
-                dr.scatter_reduce(dr.ReduceOp.Add, acc, mi.Vector3f(g), i, act)
-            n = dr.norm(acc)
-            step = dr.select(interior & (n > 0), acc / dr.maximum(n, 1e-30), 0.0) * h
-            v = mi.Point3f(v + step)
-            vol = _volumes(v, tets)
-        moved = self.vertices + mi.Vector3f(v - dr.detach(self.vertices))
-        return FlexiCubesTetMesh(vertices=mi.Point3f(moved), tets=tets,
-                                 num_surface_vertices=self.num_surface_vertices, surface=self.surface)
-
-
-def _volumes(v, tets):
-    a, b, c, d = (dr.gather(mi.Point3f, v, i) for i in (tets.x, tets.y, tets.z, tets.w))
-    return dr.dot(b - a, dr.cross(c - a, d - a)) / 6.0
+        ns = self.num_surface_vertices
+        V = np.asarray(dr.detach(self.vertices).numpy(), np.float64).T.reshape(-1, 3)
+        T = np.asarray(self.tets.numpy(), np.int64).T.reshape(-1, 4)
+        f = np.asarray(self.surface.faces.numpy(), np.int64).T.reshape(-1, 3)
+        V, T_new, splits = _untangle.repair(V, T, ns, f, iterations=iterations, target=target,
+                                            max_move=max_move, flips=flips, steiner=steiner, rounds=rounds)
+        # the differentiable positions: the original vertices, then each
+        # Steiner point as the midpoint of its edge, plus the displacement
+        base = self.vertices
+        for pairs in splits:
+            ends = [dr.gather(mi.Point3f, base, mi.UInt32(np.ascontiguousarray(pairs[:, k], dtype=np.uint32)))
+                    for k in (0, 1)]
+            base = _concat_points([base, mi.Point3f(0.5 * (ends[0] + ends[1]))])
+        v = mi.Point3f(*np.ascontiguousarray(V.T, dtype=np.float32))
+        moved = base + mi.Vector3f(v - dr.detach(base))
+        tets = self.tets if T_new is T else mi.Vector4u(*np.ascontiguousarray(T_new.T, dtype=np.uint32))
+        return FlexiCubesTetMesh(vertices=mi.Point3f(moved), tets=tets, num_surface_vertices=ns,
+                                 surface=self.surface)
 
 
 def _concat_points(parts):

@@ -13,6 +13,7 @@
 Writes its sections of docs/benchmarks.md.
 
     .venv/bin/python scripts/bench_fit.py [--iters 1000] [--meshes spot block ...] [--skip-quality]
+    .venv/bin/python scripts/bench_fit.py --skip-timing --views 64 --batch 8 --sdf on --sdf-loss block featuretype
 """
 
 from __future__ import annotations
@@ -120,13 +121,13 @@ def timing(size, iters=6):
     return {k: statistics.median(v) for k, v in phases.items()}
 
 
-def quality(mesh, iters, w_sdf):
+def quality(mesh, iters, w_sdf, views=8, batch=4):
     from mi_flexicubes.fit import FitConfig, fit
 
     d = tempfile.mkdtemp()
     t = time.perf_counter()
-    rep = fit(mesh, os.path.join(d, "run"), FitConfig(res=64, iters=iters, views=8, image_size=128,
-                                                      w_sdf=w_sdf), progress=False)
+    rep = fit(mesh, os.path.join(d, "run"), FitConfig(res=64, iters=iters, views=views, batch=batch,
+                                                      image_size=128, w_sdf=w_sdf), progress=False)
     rep["seconds"] = time.perf_counter() - t
     return rep
 
@@ -173,7 +174,12 @@ def main():
     ap.add_argument("--meshes", nargs="*", default=None)
     ap.add_argument("--skip-timing", action="store_true")
     ap.add_argument("--skip-quality", action="store_true")
-    ap.add_argument("--sdf-loss", nargs="*", default=None, help="meshes to also run with the SDF loss")
+    ap.add_argument("--sdf-loss", nargs="*", default=None,
+                    help="meshes to run both with and without the SDF loss (default: all)")
+    ap.add_argument("--sdf", choices=("off", "on"), default="off",
+                    help="the SDF loss of the meshes not named by --sdf-loss (default off)")
+    ap.add_argument("--views", type=int, default=8, help="views in the rig (default 8)")
+    ap.add_argument("--batch", type=int, default=4, help="views rendered per iteration (default 4)")
     ap.add_argument("--calibration", action="store_true",
                     help="only measure each reference against itself (the metrics' sampling floor)")
     a = ap.parse_args()
@@ -230,8 +236,9 @@ def main():
     results = {}
     for name in meshes:
         path = mesh_path(name)
-        for w_sdf in ([0.0, 2000.0] if (a.sdf_loss is None or name in a.sdf_loss) else [0.0]):
-            r = quality(path, a.iters, w_sdf)
+        both = a.sdf_loss is None or name in a.sdf_loss
+        for w_sdf in ([0.0, 2000.0] if both else [2000.0] if a.sdf == "on" else [0.0]):
+            r = quality(path, a.iters, w_sdf, a.views, a.batch)
             m = r["metrics"]
             results[f"{name}/{w_sdf}"] = r
             print(name, w_sdf, json.dumps(m), flush=True)
@@ -240,11 +247,14 @@ def main():
                         f"{fmt(m['ecd'], '3g')} | {fmt(m['ef1'], '2f')} | {m['in_gt_5deg_pct']:.1f} | "
                         f"{m['sa_lt_10deg_pct']:.2f} | {m['non_manifold_edges']} / {m['non_manifold_vertices']} | "
                         f"{r['faces']} |")
-    write_section("fit-quality", "\n".join([
-        "## Reconstruction quality at 64^3",
+    met = sorted({k.split("/")[0] for k, r in results.items() if r["metrics"]["cd"] <= PAPER["cd"]})
+    section = "fit-quality" if a.views == 8 else f"fit-quality-{a.views}-views"
+    title = "## Reconstruction quality at 64^3" + ("" if a.views == 8 else f", {a.views} views")
+    write_section(section, "\n".join([
+        title,
         "",
-        f"Written by `scripts/bench_fit.py` ({time.strftime('%Y-%m-%d')}), {a.iters} iterations, 8 views of "
-        "128^2 (4 per iteration), mask + depth losses and the regularisers with their defaults "
+        f"Written by `scripts/bench_fit.py` ({time.strftime('%Y-%m-%d')}), {a.iters} iterations, {a.views} views of "
+        f"128^2 ({a.batch} per iteration), mask + depth losses and the regularisers with their defaults "
         "(`mi_flexicubes/fit.py`); shapes scaled to a longest side of 1.8 in [-1, 1]^3. Metrics as defined in "
         "`mi_flexicubes/metrics.py` (CD: sum of the two mean squared nearest-neighbour distances over 100k "
         "points; F1 at 0.003; ECD/EF1 on crease points, EF1 at 0.005).",
@@ -254,6 +264,8 @@ def main():
         *rows,
         f"| paper, Table 2, FlexiCubes 64^3 | yes | {PAPER['cd']:.3g} | {PAPER['f1']:.2f} | {PAPER['ecd']:.3g} | "
         f"{PAPER['ef1']:.2f} | - | {PAPER['sa_lt_10deg_pct']:.2f} | 0 / 0 | - |",
+        "",
+        f"CD at or below the paper's in at least one row: {', '.join(met) if met else 'none'}.",
     ]))
     return 0
 

@@ -3,7 +3,7 @@
 
 For every fixture in tests/data/kaolin (kaolin_seed*), both tet meshes of the
 same field (inference mode, kaolin's `tet_infer` and ours with the fixture's
-weights and deformation; and plain, ours only) are measured: share of
+weights and deformation, as extracted and after `untangle()`; and plain, ours only) are measured: share of
 negatively oriented tets, total signed and absolute volume against the volume
 the surface encloses, boundary triangles against surface triangles, and the
 longest tet edge in cells. Writes a section of docs/benchmarks.md.
@@ -57,20 +57,31 @@ def main():
         k = measure(d["tet_infer_vertices"], d["tet_infer_faces"], d["weighted_infer_vertices"],
                     d["weighted_infer_faces"], 1.0 / R)
         o = measure(*ours.numpy(), sv, sf, 1.0 / R)
+        tu = ours.untangle()
+        u = measure(*tu.numpy(), sv, sf, 1.0 / R)
+        from bench_untangle import near_self_intersection
+
+        bad = np.nonzero(tu.signed_volumes().numpy() <= 0)[0]
+        u["note"] = f"{len(bad)} inverted, {near_self_intersection(tu, bad, 1.0 / R)} of them at a self-intersection"
         plain = fc.extract(a["sdf"], tetmesh=True)
         p = measure(*plain.numpy(), *plain.surface.numpy(), 1.0 / R)
-        for who, m in (("kaolin tet_infer", k), ("ours, same weights", o), ("ours, plain", p)):
+        for who, m in (("kaolin tet_infer", k), ("ours, same weights", o), ("ours, same weights, untangle()", u),
+                       ("ours, plain", p)):
             rows.append(f"| {name} | {who} | {m['tets']} | {100 * m['neg']:.1f} | {m['zero']} | {m['vol']:.4f} | "
-                        f"{m['absvol']:.4f} | {m['bnd']:.2f} | {m['edge']:.2f} |")
+                        f"{m['absvol']:.4f} | {m['bnd']:.2f} | {m['edge']:.2f} | {m.get('note', '')} |")
     text = "\n".join([
         "## Tetrahedral meshes against kaolin's",
         "",
         "Written by `scripts/compare_kaolin_tets.py` on the kaolin fixtures (inference mode). Volumes are relative "
         "to the volume the surface encloses; boundary = boundary triangles of the tet mesh / surface triangles "
-        "(1.00: bounded by exactly the surface). See `docs/tetmesh.md`.",
+        "(1.00: bounded by exactly the surface). `untangle()` repairs the tets that the fixtures' strong "
+        "deformation inverted (smoothing, flips, edge splits; `docs/tetmesh.md`); `remaining`: its inverted tets, "
+        "and how many lie within 0.3 cells of a self-intersection of the extracted surface (where no positive "
+        "tet mesh bounded by it exists). See `docs/tetmesh.md`.",
         "",
-        "| field | mesh | tets | negative % | zero-volume | volume | abs. volume | boundary / surface | longest edge (cells) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| field | mesh | tets | negative % | zero-volume | volume | abs. volume | boundary / surface | longest edge (cells) "
+        "| remaining |",
+        "|---|---|---|---|---|---|---|---|---|---|",
         *rows,
     ])
     write_section("tets", text)

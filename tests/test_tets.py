@@ -11,6 +11,7 @@ import pytest
 import mi_flexicubes as mf
 from helpers import canonical_faces, signed_volume
 from mi_flexicubes.tetmesh import read_msh
+from mi_flexicubes.untangle import _np_volumes, edge_removal_pass, edge_split_pass
 from test_manifold import _field
 
 KAOLIN = sorted(glob.glob(os.path.join(os.path.dirname(__file__), "data", "kaolin", "kaolin_seed*_smooth.npz")))
@@ -156,31 +157,100 @@ def test_tet_arguments():
     assert empty.num_tets == 0 and empty.numpy()[1].shape == (0, 4)
 
 
-def test_untangle_moves_interior_vertices_only():
+def test_untangle_makes_deformed_tets_positive():
     """Deformation can move inside grid vertices past the surface; untangle()
-    moves interior vertices until most inverted tets are positive, leaving
-    the surface, the connectivity and the total volume as they were."""
-    inverted_before = inverted_after = 0
-    for seed in range(3):
+    (smoothing, flips, edge splits) makes every tet positive on these fields
+    and keeps the mesh conforming: bounded by exactly the same surface, no
+    face in three tets, the same total volume, surface vertices unmoved."""
+    inverted_before = steiner = 0
+    for seed, sd in [(0, 0.4), (1, 0.4), (2, 0.4), (0, 0.8), (1, 0.8), (2, 0.8)]:
         r, s = _field(12, seed, "spheres")
         fc = mf.FlexiCubes(r)
         rng = np.random.default_rng(seed)
-        d = mi.Float(rng.normal(0, 0.4, 3 * fc.n_vertices).astype(np.float32))
+        d = mi.Float(rng.normal(0, sd, 3 * fc.n_vertices).astype(np.float32))
         dr.enable_grad(d)
         tm = fc.extract(s, tetmesh=True, deform=d)
         tu = tm.untangle()
-        v0, t0 = tm.numpy()
-        v1, t1 = tu.numpy()
+        v0, _ = tm.numpy()
+        v1, _ = tu.numpy()
         ns = tm.num_surface_vertices
-        assert np.array_equal(t0, t1) and np.array_equal(v0[:ns], v1[:ns])
-        vol0, vol1 = tm.signed_volumes().numpy(), tu.signed_volumes().numpy()
-        assert vol1.sum() == pytest.approx(vol0.sum(), rel=1e-4)
-        inverted_before += int(np.sum(vol0 <= 0))
-        inverted_after += int(np.sum(vol1 <= 0))
+        assert tu.num_surface_vertices == ns and np.array_equal(v0[:ns], v1[:ns])
+        st0, st = tet_stats(tm, float(fc.grid.cell.max())), tet_stats(tu, float(fc.grid.cell.max()))
+        assert st["extra_boundary"] == 0 and st["missing_surface"] == 0 and st["overfull_faces"] == 0
+        assert st["volume"] == pytest.approx(st0["volume"], rel=1e-5)
+        assert st["max_edge_cells"] < 3.0
+        assert np.all(st["vol"] > 0), (seed, sd, int(np.sum(st["vol"] <= 0)))
+        inverted_before += int(np.sum(st0["vol"] <= 0))
+        steiner += tu.num_vertices - tm.num_vertices
         # gradients still reach the deformation through the moved vertices
         dr.backward(dr.sum(dr.squared_norm(tu.vertices)))
         assert np.abs(dr.grad(d).numpy()).max() > 0
-    assert inverted_before > 20
-    assert inverted_after <= 0.25 * inverted_before
+    assert inverted_before > 100
+    # without flips and edge splits, smoothing alone leaves some
+    assert int(np.sum(tm.untangle(flips=False, steiner=False).signed_volumes().numpy() <= 0)) > 0
     with pytest.raises(ValueError, match="iterations"):
         tm.untangle(iterations=-1)
+    with pytest.raises(ValueError, match="max_move"):
+        tm.untangle(max_move=-1.0)
+    with pytest.raises(ValueError, match="rounds"):
+        tm.untangle(rounds=0)
+
+
+def _octahedron(axis_top):
+    """Poles at z = +-1 (the top one at ``axis_top``), a ring of 4 at z = 0;
+    the 4 tets around the pole axis, oriented (e0, e1, r_i, r_i+1)."""
+    V = np.array([[0, 0, -1], axis_top, [1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0]], np.float64)
+    T = np.array([[0, 1, 2 + i, 2 + (i + 1) % 4] for i in range(4)], np.int64)
+    return V, T
+
+
+def test_edge_removal_4_4_flip():
+    """A pole pushed past the ring's side inverts a tet around the axis;
+    removing the axis edge (4-4 flip) gives positive tets with the same
+    boundary and volume."""
+    V, T = _octahedron([1.6, 0, 0.3])
+    vol = _np_volumes(V, T)
+    assert vol.min() <= 0
+    T2, n = edge_removal_pass(V, T)
+    assert n == 1 and len(T2) == 4
+    assert _np_volumes(V, T2).min() > 0
+    assert _np_volumes(V, T2).sum() == pytest.approx(vol.sum())
+    assert _boundary(T2) == _boundary(T)
+    assert not np.any(np.all(np.isin(T2, [0, 1]).sum(1, keepdims=True) == 2, 1))  # the axis edge is gone
+    # a diagonal that exists elsewhere in the mesh is not added
+    extra = np.array([[2, 4, 6, 7], [3, 5, 8, 9]])
+    V2 = np.concatenate([V, np.random.default_rng(0).normal(0, 1, (4, 3)) + 5])
+    T3, n3 = edge_removal_pass(V2, np.concatenate([T, extra]))
+    assert n3 == 0 and len(T3) == 6
+
+
+def test_edge_removal_3_2_flip_and_edge_split():
+    """Three tets around an axis that passes beside their ring's triangle
+    (one of them inverted) become two positive ones (3-2 flip); an edge
+    split keeps volume and boundary."""
+    V = np.array([[2, 0, -1], [2, 0, 1], [1, 0, 0], [-0.5, 0.87, 0], [-0.5, -0.87, 0]], np.float64)
+    T = np.array([[0, 1, 2, 3], [0, 1, 3, 4], [0, 1, 4, 2]], np.int64)
+    vol = _np_volumes(V, T)
+    assert vol.min() < 0 < vol.sum()
+    T2, n = edge_removal_pass(V, T)
+    assert n == 1 and len(T2) == 2
+    assert _np_volumes(V, T2).min() > 0
+    assert _np_volumes(V, T2).sum() == pytest.approx(vol.sum())
+    assert _boundary(T2) == _boundary(T)
+    # the split of an inverted tet's longest interior edge
+    V, T = _octahedron([1.6, 0, 0.3])
+    T3, pairs = edge_split_pass(V, T, np.zeros((0, 2), np.int64))
+    assert len(pairs) == 1 and len(T3) == 8
+    V3 = np.concatenate([V, 0.5 * (V[pairs[:, 0]] + V[pairs[:, 1]])])
+    assert _np_volumes(V3, T3).sum() == pytest.approx(_np_volumes(V, T).sum())
+    assert _boundary(T3) == _boundary(T)
+    # surface edges are never split
+    ring = np.array([[2, 3], [3, 4], [4, 5], [5, 2], [0, 2], [0, 3], [0, 4], [0, 5], [1, 2], [1, 3], [1, 4], [1, 5]])
+    T4, pairs4 = edge_split_pass(V, T, ring)
+    assert set(map(tuple, np.sort(pairs4, 1))) == {(0, 1)}
+
+
+def _boundary(T):
+    faces = np.concatenate([T[:, [0, 2, 1]], T[:, [0, 1, 3]], T[:, [0, 3, 2]], T[:, [1, 2, 3]]])
+    key = [tuple(sorted(f)) for f in faces]
+    return sorted(k for k in set(key) if key.count(k) == 1)

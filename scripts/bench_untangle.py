@@ -1,0 +1,152 @@
+#!/usr/bin/env python
+"""Benchmark FlexiCubesTetMesh.untangle(): how many deformed tets it repairs.
+
+Families of fields (12 each, as in tests/test_manifold.py: unions of spheres,
+uniform and binary random signs), extracted with tetmesh=True under random
+deformation (normal, standard deviation `sd`, before the tanh that bounds it
+to half a cell), some with random alpha/beta/gamma in training mode; and the
+final parameters of a short reconstruction of the bundled spot.obj. For each:
+tets, inverted tets as extracted, after smoothing alone
+(`untangle(flips=False, steiner=False)`) and after the full repair, Steiner
+points added, how many of the remaining inverted tets lie within 0.3 cells
+of a self-intersection of the extracted surface (where no positive tet mesh
+bounded by it exists), the longest tet edge and the seconds untangle() took.
+Conformity (boundary = surface, no face in three tets, total volume) is
+checked on every mesh. Writes the `tets-untangle` section of docs/benchmarks.md.
+
+    .venv/bin/python scripts/bench_untangle.py
+"""
+
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "tests"))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+
+def near_self_intersection(tm, bad, cell):
+    """How many of the tets ``bad`` have their centroid within 0.3 cells of
+    a self-intersection of ``tm.surface``."""
+    from mi_flexicubes.metrics import self_intersections
+
+    if len(bad) == 0:
+        return 0
+    e, t = self_intersections(*tm.surface.numpy())
+    if len(e) == 0:
+        return 0
+    pts = np.concatenate([e.reshape(-1, 3), t.reshape(-1, 3)])
+    V, T = tm.numpy()
+    c = V[T[bad]].mean(1)
+    d = np.min(np.linalg.norm(c[:, None, :] - pts[None, :, :], axis=2), axis=1)
+    return int(np.sum(d < 0.3 * cell))
+
+
+def measure(meshes, cell):
+    from test_tets import tet_stats
+
+    acc = dict(n=0, before=0, smooth=0, after=0, steiner=0, near=0, edge=0.0, seconds=0.0)
+    for tm in meshes:
+        if tm.num_tets == 0:
+            continue
+        st0 = tet_stats(tm, cell)
+        acc["before"] += int(np.sum(st0["vol"] <= 0))
+        acc["smooth"] += int(np.sum(tm.untangle(flips=False, steiner=False).signed_volumes().numpy() <= 0))
+        t = time.perf_counter()
+        tu = tm.untangle()
+        acc["seconds"] += time.perf_counter() - t
+        st = tet_stats(tu, cell)
+        assert st["extra_boundary"] == 0 and st["missing_surface"] == 0 and st["overfull_faces"] == 0
+        assert abs(st["volume"] / st0["volume"] - 1) < 1e-5
+        bad = np.nonzero(st["vol"] <= 0)[0]
+        acc["n"] += st["n"]
+        acc["after"] += len(bad)
+        acc["steiner"] += tu.num_vertices - tm.num_vertices
+        acc["near"] += near_self_intersection(tu, bad, cell)
+        acc["edge"] = max(acc["edge"], st["max_edge_cells"])
+    return acc
+
+
+def field_meshes(kind, res, sd, training, weighted, seeds=12):
+    import mitsuba as mi
+    from test_manifold import _field
+
+    import mi_flexicubes as mf
+
+    for seed in range(seeds):
+        r, s = _field(res, seed, kind)
+        fc = mf.FlexiCubes(r)
+        rng = np.random.default_rng(seed)
+        kw = dict(deform=mi.Float(rng.normal(0, sd, 3 * fc.n_vertices).astype(np.float32)))
+        if weighted:
+            kw.update(alpha=rng.normal(0, 1, fc.n_cubes * 8).astype(np.float32),
+                      beta=rng.normal(0, 1, fc.n_cubes * 12).astype(np.float32),
+                      gamma=rng.normal(0, 1, fc.n_cubes).astype(np.float32))
+        yield fc.extract(s, tetmesh=True, training=training, **kw)
+
+
+def reconstruction_meshes(res=48, iters=300):
+    import mi_flexicubes as mf
+    from mi_flexicubes.fit import FitConfig, fit
+
+    out = os.path.join(tempfile.mkdtemp(), "run")
+    fit(os.path.join(ROOT, "tests", "data", "meshes", "spot.obj"), out,
+        FitConfig(res=res, iters=iters, views=8, image_size=128), progress=False)
+    c = np.load(os.path.join(out, "checkpoint.npz"))
+    fc = mf.FlexiCubes(res)
+    for training in (False, True):
+        yield fc.extract(c["p_sdf"], alpha=c["p_alpha"], beta=c["p_beta"], gamma=c["p_gamma"],
+                         deform=c["p_deform"], tetmesh=True, training=training)
+
+
+def main():
+    import mi_flexicubes as mf
+
+    mf.select_variant("llvm_ad_rgb")
+    from _bench_doc import write_section
+    from bench_extract import machine_info
+
+    cases = [
+        ("spheres 16^3", "spheres", 16, 0.3, False, False),
+        ("spheres 16^3", "spheres", 16, 0.6, False, False),
+        ("spheres 16^3", "spheres", 16, 1.0, False, False),
+        ("spheres 16^3", "spheres", 16, 1.0, True, False),
+        ("spheres 16^3, random weights", "spheres", 16, 1.0, True, True),
+        ("uniform 12^3", "uniform", 12, 0.6, False, False),
+        ("binary 12^3", "binary", 12, 0.6, True, False),
+    ]
+    rows = []
+    for name, kind, res, sd, training, weighted in cases:
+        a = measure(field_meshes(kind, res, sd, training, weighted), 1.0 / res * 2)
+        rows.append((name, f"{sd}", "training" if training else "inference", a))
+        print(rows[-1], flush=True)
+    a = measure(reconstruction_meshes(), 2.0 / 48)
+    rows.append(("spot.obj fit, 48^3, 300 iterations (both modes)", "optimised", "both", a))
+    print(rows[-1], flush=True)
+    lines = [f"| {n} | {sd} | {mode} | {a['n']} | {a['before']} | {a['smooth']} | {a['after']} | {a['near']} | "
+             f"{a['steiner']} | {a['edge']:.2f} | {a['seconds']:.1f} |" for n, sd, mode, a in rows]
+    write_section("tets-untangle", "\n".join([
+        "## Repairing deformed tets (`untangle()`)",
+        "",
+        f"Written by `scripts/bench_untangle.py` ({time.strftime('%Y-%m-%d')}). Machine: {machine_info()}. "
+        "12 fields per row (unions of spheres, uniform and binary random signs), raw deformation drawn with "
+        "standard deviation `sd` (FlexiCubes bounds it to half a cell with a tanh); `smoothing` is "
+        "`untangle(flips=False, steiner=False)`, `untangle()` the full repair (smoothing, 3-2/4-4 flips, edge "
+        "splits; `mi_flexicubes/untangle.py`). Every repaired mesh was checked: bounded by exactly the surface, "
+        "no face in three tets, total volume unchanged. `at self-intersection`: remaining inverted tets within "
+        "0.3 cells of a place where the extracted surface intersects itself, where no positively oriented tet "
+        "mesh bounded by that surface exists.",
+        "",
+        "| fields | sd | mode | tets | inverted | after smoothing | after untangle() | of those at self-intersection | "
+        "Steiner points | longest edge (cells) | untangle() s (all meshes) |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        *lines,
+    ]))
+
+
+if __name__ == "__main__":
+    main()
