@@ -31,7 +31,8 @@ Tets are positive on an undeformed grid: each quad is split along a
 diagonal that keeps its pyramid positive where only one does (in training,
 its midpoint is put on that diagonal; :func:`~mi_flexicubes.extract.extract_surface`
 with ``apex_split``). Only a quad where neither diagonal does, or deformation
-that folds cells, leaves inverted tets (docs/tetmesh.md has the rates).
+that folds cells, leaves inverted tets (docs/tetmesh.md has the rates);
+:meth:`FlexiCubesTetMesh.untangle` (:mod:`mi_flexicubes.untangle`) repairs them.
 
 Export: Gmsh MSH 2.2 ASCII (:func:`write_msh`, :func:`read_msh`), which Gmsh,
 meshio and ParaView read.
@@ -160,9 +161,9 @@ class FlexiCubesTetMesh:
 
         Deformation can carry inside grid vertices past the surface, and a tet
         mesh bounded by the surface cannot use them with positive volume.
-        Smoothing of interior vertices, 3-2 and 4-4 flips (``flips``) and edge
-        splits (``steiner``), alternated for at most ``rounds`` rounds around
-        the inverted tets (:mod:`mi_flexicubes.untangle` states them); the
+        Smoothing and optimal placement of interior vertices, 3-2 and 4-4
+        flips (``flips``) and edge splits (``steiner``), alternated for at
+        most ``rounds`` rounds around the inverted tets (:mod:`mi_flexicubes.untangle` states them); the
         surface's vertices and triangles stay exactly as extracted, the mesh
         stays conforming with the same total volume, and away from the
         inverted tets nothing changes. With every tet positive the result is
@@ -173,7 +174,7 @@ class FlexiCubesTetMesh:
             target: the volume smoothing aims for, times the mean tet volume.
             max_move: how far a vertex may move, in mean tet edge lengths.
             flips, steiner: enable edge removal and edge splits.
-            rounds: at most this many rounds of smoothing and flips or splits.
+            rounds: at most this many rounds of smoothing, placement and flips or splits.
 
         Gradients pass through the moved vertices as through the original
         ones (the displacement is a constant; a new vertex is the midpoint of

@@ -4,17 +4,22 @@ A FlexiCubes tet mesh is conforming and bounded by the extracted surface by
 construction, and its signed volumes add up to the volume the surface
 encloses. Grid deformation can still invert tets: an inside grid vertex or
 an inside cube's centre moved past the surface, or a cell folded, cannot be
-used with positive volume. Three local operations from tet mesh improvement
-(smoothing, topological flips, vertex insertion) repair them without touching
-the surface (its vertices and triangles stay exactly as extracted):
+used with positive volume. The local operations of tet mesh improvement
+(smoothing, vertex placement, topological flips, vertex insertion) repair
+them without touching the surface (its vertices and triangles stay exactly
+as extracted), in rounds, on the tets around the inverted ones:
 
 * smoothing: a tet's volume is linear in each of its vertices,
   :math:`6V = (b - a) \cdot ((c - a) \times (d - a))`, with gradient
   :math:`\nabla_b 6V = (c - a) \times (d - a)` (and cyclically,
-  :math:`\nabla_a = -\sum` of the others). Interior vertices of tets below
-  :math:`\tau` and their neighbours take normalised ascent steps on
+  :math:`\nabla_a = -\sum` of the others). Interior vertices of inverted
+  tets and their neighbours take normalised ascent steps on
   :math:`\sum_t \max(0, \tau - V_t)`, each kept within ``max_move`` of where
-  it started (Dr.Jit, on the tets around them only);
+  it started (Dr.Jit);
+* vertex placement: each interior vertex of a tet still inverted goes, its
+  neighbours fixed, to the point furthest inside the planes of its star's
+  opposite faces within the same distance of its start (a linear programme
+  per vertex, after Freitag and Plassmann), unless that inverts more tets;
 * edge removal: an interior edge :math:`(e_0, e_1)` of an inverted tet whose
   star is the 3 or 4 tets :math:`(e_0, e_1, r_i, r_{i+1})` around a ring
   :math:`r` is replaced by :math:`(e_0, t)` and :math:`(e_1, \bar t)` over the
@@ -33,7 +38,8 @@ enclosed volume, hence exactly once. Where the extracted surface itself
 intersects itself no such mesh exists, and tets there stay inverted.
 
 The topological passes work on whole numpy arrays (the tets around the
-inverted ones); the repair runs once per mesh, outside any gradient path
+inverted ones), the placement solves one small programme per vertex of an
+inverted tet (scipy's HiGHS); the repair runs once per mesh, outside any gradient path
 (connectivity is discrete; the caller carries gradients through the moved
 vertices).
 """
@@ -66,15 +72,17 @@ def repair(V, T, num_surface_vertices, surface_faces, iterations=200, target=0.0
     tau = target * mean_vol
     f = np.asarray(surface_faces, np.int64)
     boundary = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    # volumes below `floor` count as inverted: the output is float32
-    floor = 1e-6 * mean_vol
+    # volumes at or below `floor` count as inverted (computed in float64 from
+    # the float32 coordinates the mesh will have)
+    floor = 0.0
     splits = []
     best = (int(np.sum(vol <= floor)), V, T, 0)  # the state with the fewest inverted tets
     for _ in range(rounds):
         n_bad = int(np.sum(vol <= floor))
         if n_bad == 0:
             break
-        V = _smooth_near(V, V0, T, ns, vol, iterations, h, tau, max_move * edge)
+        V = _smooth_near(V, V0, T, ns, vol, iterations, h, tau, max_move * edge, floor)
+        V = _place_vertices(V, V0, T, ns, floor, max_move * edge)
         vol = _np_volumes(V, T)
         changed = 0
         if flips and np.any(vol <= floor):
@@ -94,16 +102,25 @@ def repair(V, T, num_surface_vertices, surface_faces, iterations=200, target=0.0
         if changed == 0 and int(np.sum(vol <= floor)) >= n_bad:
             break
     # splits can leave more inverted tets than they started from
-    _, V, T, n_splits = best
+    n_bad, V, T, n_splits = best
+    # last, the optimal placement alone, which never adds an inverted tet
+    for _ in range(3):
+        if n_bad == 0:
+            break
+        V = _place_vertices(V, V0[:len(V)], T, ns, floor, max_move * edge)
+        n_now = int(np.sum(_np_volumes(V, T) <= floor))
+        if n_now >= n_bad:
+            break
+        n_bad = n_now
     return V, T, splits[:n_splits]
 
 
-def _smooth_near(V, V0, T, ns, vol, iterations, h, tau, max_move):
+def _smooth_near(V, V0, T, ns, vol, iterations, h, tau, max_move, floor=0.0):
     r"""Smoothing (see :meth:`FlexiCubesTetMesh.untangle`) restricted to the
-    interior vertices of tets below ``tau`` and their interior neighbours,
-    over the tets around them. ``V``, ``V0`` (n, 3), ``T`` (m, 4) numpy;
-    returns the new ``V``."""
-    low = vol < tau
+    interior vertices of inverted tets (volume ``<= floor``) and their
+    interior neighbours, over the tets around them. ``V``, ``V0`` (n, 3),
+    ``T`` (m, 4) numpy; returns the new ``V``."""
+    low = vol <= floor
     if not low.any() or iterations == 0:
         return V
     n_v = len(V)
@@ -124,6 +141,66 @@ def _smooth_near(V, V0, T, ns, vol, iterations, h, tau, max_move):
     out = V.copy()
     out[ids] = np.asarray(v.numpy(), np.float64).T.reshape(-1, 3)
     return out
+
+
+def _place_vertices(V, V0, T, ns, floor, radius):
+    r"""Optimal placement of single vertices (after Freitag and Plassmann's
+    untangling): for each interior vertex of an inverted tet, with the
+    others fixed, every tet of its star has :math:`6V_t(x) = g_t \cdot x + b_t`
+    (linear in the vertex), and :math:`d_t(x) = (g_t \cdot x + b_t) / |g_t|`
+    is the vertex's signed distance from the plane of the opposite face. The
+    linear programme
+
+    .. math:: \max_{x, s} s \quad\text{s.t.}\quad d_t(x) \ge s,
+              \quad |x - x^0|_\infty \le r
+
+    gives the position furthest inside all those planes within ``radius``
+    of the vertex's start ``V0`` (all tets positive where :math:`s > 0`). The
+    vertex moves there unless that leaves more of its tets inverted.
+    Vertices are placed one after the other (Gauss-Seidel); there are as
+    many programmes as vertices of inverted tets, a few per thousand tets.
+    Returns the new ``V``."""
+    from scipy.optimize import linprog
+
+    vol = _np_volumes(V, T)
+    bad = vol <= floor
+    cand = np.unique(T[bad].ravel())
+    cand = cand[cand >= ns]
+    if len(cand) == 0:
+        return V
+    V = V.copy()
+    is_cand = np.zeros(len(V), bool)
+    is_cand[cand] = True
+    rows = np.nonzero(np.any(is_cand[T], 1))[0]
+    Ts = T[rows]
+    for a in cand:
+        tt, slot = np.nonzero(Ts == a)
+        P = V[Ts[tt]]  # (k, 4, 3)
+        g = [np.cross(P[:, 2] - P[:, 0], P[:, 3] - P[:, 0]), np.cross(P[:, 3] - P[:, 0], P[:, 1] - P[:, 0]),
+             np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])]
+        grads = np.stack([-(g[0] + g[1] + g[2])] + g, 1)  # d(6V)/d(vertex k), independent of that vertex
+        G = grads[np.arange(len(tt)), slot]
+        x0 = V[a]
+        six_v = _np_volumes(V, Ts[tt]) * 6.0
+        B = six_v - G @ x0
+        # rows as signed distances to the planes of the opposite faces, the
+        # unknowns as the offset from the start in units of the radius: a
+        # well-scaled programme whatever the tets' sizes
+        norm = np.maximum(np.linalg.norm(G, axis=1), 1e-300)
+        c0 = V0[a]
+        A = np.hstack([-G / norm[:, None], np.ones((len(G), 1))])
+        b = (G @ c0 + B) / norm / radius
+        res = linprog(np.array([0.0, 0.0, 0.0, -1.0]), A_ub=A, b_ub=b,
+                      bounds=[(-1.0, 1.0)] * 3 + [(None, None)], method="highs")
+        if res.status != 0:
+            continue
+        res.x[:3] = c0 + radius * res.x[:3]
+        x = res.x[:3].astype(np.float32).astype(np.float64)
+        new = G @ x + B
+        n_new, n_old = np.sum(new <= 6.0 * floor), np.sum(six_v <= 6.0 * floor)
+        if n_new < n_old or (n_new == n_old and new.min() > six_v.min()):
+            V[a] = x
+    return V
 
 
 def _smooth(v, v0, tets, movable, iterations, h, tau, max_move):

@@ -6,8 +6,9 @@ uniform and binary random signs), extracted with tetmesh=True under random
 deformation (normal, standard deviation `sd`, before the tanh that bounds it
 to half a cell), some with random alpha/beta/gamma in training mode; and the
 final parameters of a short reconstruction of the bundled spot.obj. For each:
-tets, inverted tets as extracted, after smoothing alone
-(`untangle(flips=False, steiner=False)`) and after the full repair, Steiner
+tets, inverted tets as extracted, after moving vertices alone (smoothing
+and placement: `untangle(flips=False, steiner=False)`) and after the full
+repair, Steiner
 points added, how many of the remaining inverted tets lie within 0.3 cells
 of a self-intersection of the extracted surface (where no positive tet mesh
 bounded by it exists), the longest tet edge and the seconds untangle() took.
@@ -134,14 +135,14 @@ def main():
         "",
         f"Written by `scripts/bench_untangle.py` ({time.strftime('%Y-%m-%d')}). Machine: {machine_info()}. "
         "12 fields per row (unions of spheres, uniform and binary random signs), raw deformation drawn with "
-        "standard deviation `sd` (FlexiCubes bounds it to half a cell with a tanh); `smoothing` is "
-        "`untangle(flips=False, steiner=False)`, `untangle()` the full repair (smoothing, 3-2/4-4 flips, edge "
-        "splits; `mi_flexicubes/untangle.py`). Every repaired mesh was checked: bounded by exactly the surface, "
+        "standard deviation `sd` (FlexiCubes bounds it to half a cell with a tanh); `vertices moved` is "
+        "`untangle(flips=False, steiner=False)` (smoothing and per-vertex placement only), `untangle()` the full "
+        "repair (also 3-2/4-4 flips and edge splits; `mi_flexicubes/untangle.py`). Every repaired mesh was checked: bounded by exactly the surface, "
         "no face in three tets, total volume unchanged. `at self-intersection`: remaining inverted tets within "
         "0.3 cells of a place where the extracted surface intersects itself, where no positively oriented tet "
         "mesh bounded by that surface exists.",
         "",
-        "| fields | sd | mode | tets | inverted | after smoothing | after untangle() | of those at self-intersection | "
+        "| fields | sd | mode | tets | inverted | vertices moved | after untangle() | of those at self-intersection | "
         "Steiner points | longest edge (cells) | untangle() s (all meshes) |",
         "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
         *lines,

@@ -159,7 +159,7 @@ def test_tet_arguments():
 
 def test_untangle_makes_deformed_tets_positive():
     """Deformation can move inside grid vertices past the surface; untangle()
-    (smoothing, flips, edge splits) makes every tet positive on these fields
+    (smoothing, vertex placement, flips, edge splits) makes every tet positive on these fields
     and keeps the mesh conforming: bounded by exactly the same surface, no
     face in three tets, the same total volume, surface vertices unmoved."""
     inverted_before = steiner = 0
@@ -186,8 +186,6 @@ def test_untangle_makes_deformed_tets_positive():
         dr.backward(dr.sum(dr.squared_norm(tu.vertices)))
         assert np.abs(dr.grad(d).numpy()).max() > 0
     assert inverted_before > 100
-    # without flips and edge splits, smoothing alone leaves some
-    assert int(np.sum(tm.untangle(flips=False, steiner=False).signed_volumes().numpy() <= 0)) > 0
     with pytest.raises(ValueError, match="iterations"):
         tm.untangle(iterations=-1)
     with pytest.raises(ValueError, match="max_move"):
