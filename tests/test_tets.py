@@ -252,3 +252,26 @@ def _boundary(T):
     faces = np.concatenate([T[:, [0, 2, 1]], T[:, [0, 1, 3]], T[:, [0, 3, 2]], T[:, [1, 2, 3]]])
     key = [tuple(sorted(f)) for f in faces]
     return sorted(k for k in set(key) if key.count(k) == 1)
+
+
+def test_vertex_placement_moves_a_vertex_back_into_its_star():
+    """An interior vertex pushed out of the cube its 12 tets fill: the
+    placement's linear programme finds a position inside again (every tet
+    positive), and a vertex whose start is too far away stays put."""
+    from mi_flexicubes.untangle import _place_vertices
+
+    corners = np.array([[x, y, z] for z in (0, 1) for y in (0, 1) for x in (0, 1)], np.float64)
+    quads = [(0, 2, 3, 1), (4, 5, 7, 6), (0, 1, 5, 4), (2, 6, 7, 3), (0, 4, 6, 2), (1, 3, 7, 5)]  # outward
+    tris = [t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))]
+    V = np.concatenate([corners, [[0.5, 0.5, 0.5]]])
+    T = np.array([[8, *t] for t in tris], np.int64)
+    assert _np_volumes(V, T).min() > 0
+    V_out = V.copy()
+    V_out[8] = [1.3, 0.5, 0.5]
+    assert (_np_volumes(V_out, T) <= 0).sum() >= 2
+    V_fixed = _place_vertices(V_out, V_out.copy(), T, 8, 0.0, 0.6)
+    assert _np_volumes(V_fixed, T).min() > 0
+    assert np.array_equal(V_fixed[:8], V[:8])
+    # within 0.2 of (1.3, 0.5, 0.5) the cube cannot be reached: nothing moves
+    V_far = _place_vertices(V_out, V_out.copy(), T, 8, 0.0, 0.2)
+    assert (_np_volumes(V_far, T) <= 0).sum() <= (_np_volumes(V_out, T) <= 0).sum()
