@@ -106,6 +106,8 @@ class FlexiCubes:
             qef_reg_scale: > 0, pull of the QEF towards the centroid.
             tetmesh: return a tetrahedral mesh of the inside instead
                 (:mod:`mi_flexicubes.tetmesh`); not with ``grad_func`` or ``features``.
+                On a deformed grid some tets can be inverted: its ``untangle()``
+                repairs them (:mod:`mi_flexicubes.untangle`).
 
         Returns:
             :class:`FlexiCubesMesh` (or :class:`~mi_flexicubes.tetmesh.FlexiCubesTetMesh`
