@@ -81,22 +81,23 @@ def repair(V, T, num_surface_vertices, surface_faces, iterations=200, target=0.0
         n_bad = int(np.sum(vol <= floor))
         if n_bad == 0:
             break
-        V = _smooth_near(V, V0, T, ns, vol, iterations, h, tau, max_move * edge, floor)
-        V = _place_vertices(V, V0, T, ns, floor, max_move * edge)
-        vol = _np_volumes(V, T)
+        V, vol = _moved(V, _smooth_near(V, V0, T, ns, vol, iterations, h, tau, max_move * edge, floor), T, vol)
+        V, vol = _moved(V, _place_vertices(V, V0, T, ns, floor, max_move * edge, vol), T, vol)
         changed = 0
         if flips and np.any(vol <= floor):
-            T, changed = edge_removal_pass(V, T, floor, ns)
+            T, changed = edge_removal_pass(V, T, floor, ns, vol)
+            if changed:
+                vol = _np_volumes(V, T)
         if changed == 0 and int(np.sum(vol <= floor)) < best[0]:
             best = (int(np.sum(vol <= floor)), V, T, len(splits))
         if steiner and changed == 0 and np.any(vol <= floor):
-            T, pairs = edge_split_pass(V, T, boundary, floor)
+            T, pairs = edge_split_pass(V, T, boundary, floor, vol)
             if len(pairs):
                 mid = (0.5 * (V[pairs[:, 0]] + V[pairs[:, 1]])).astype(np.float32).astype(np.float64)
                 V, V0 = np.concatenate([V, mid]), np.concatenate([V0, mid])
                 splits.append(pairs)
                 changed = len(pairs)
-        vol = _np_volumes(V, T)
+                vol = _np_volumes(V, T)
         if int(np.sum(vol <= floor)) < best[0]:
             best = (int(np.sum(vol <= floor)), V, T, len(splits))
         if changed == 0 and int(np.sum(vol <= floor)) >= n_bad:
@@ -113,6 +114,18 @@ def repair(V, T, num_surface_vertices, surface_faces, iterations=200, target=0.0
             break
         n_bad = n_now
     return V, T, splits[:n_splits]
+
+
+def _moved(V, V_new, T, vol):
+    """``(V_new, vol)`` with the volumes of the tets around the vertices that
+    moved from ``V`` recomputed."""
+    moved = np.any(V != V_new, axis=1)
+    if not moved.any():
+        return V_new, vol
+    rows = np.nonzero(np.any(moved[T], 1))[0]
+    vol = vol.copy()
+    vol[rows] = _np_volumes(V_new, T[rows])
+    return V_new, vol
 
 
 def _smooth_near(V, V0, T, ns, vol, iterations, h, tau, max_move, floor=0.0):
@@ -143,7 +156,7 @@ def _smooth_near(V, V0, T, ns, vol, iterations, h, tau, max_move, floor=0.0):
     return out
 
 
-def _place_vertices(V, V0, T, ns, floor, radius):
+def _place_vertices(V, V0, T, ns, floor, radius, vol=None):
     r"""Optimal placement of single vertices (after Freitag and Plassmann's
     untangling): for each interior vertex of an inverted tet, with the
     others fixed, every tet of its star has :math:`6V_t(x) = g_t \cdot x + b_t`
@@ -162,7 +175,7 @@ def _place_vertices(V, V0, T, ns, floor, radius):
     Returns the new ``V``."""
     from scipy.optimize import linprog
 
-    vol = _np_volumes(V, T)
+    vol = _np_volumes(V, T) if vol is None else vol
     bad = vol <= floor
     cand = np.unique(T[bad].ravel())
     cand = cand[cand >= ns]
@@ -241,7 +254,7 @@ def _np_volumes(V, T):
     return np.einsum("...j,...j->...", b - a, np.cross(c - a, d - a)) / 6.0
 
 
-def edge_removal_pass(V, T, floor: float = 0.0, num_fixed: int = 0):
+def edge_removal_pass(V, T, floor: float = 0.0, num_fixed: int = 0, vol=None):
     r"""One pass of edge removal around the edges of inverted tets.
 
     ``V`` (n, 3) float, ``T`` (m, 4) int. For each edge :math:`(e_0, e_1)` of
@@ -255,9 +268,9 @@ def edge_removal_pass(V, T, floor: float = 0.0, num_fixed: int = 0):
     inverted; a flip may not create an inverted tet whose vertices are all
     among the first ``num_fixed`` (surface vertices: smoothing could never
     repair it). Whole-array numpy; returns the new ``T`` and the number of
-    edges removed.
+    edges removed. ``vol``: the tets' volumes, if known.
     """
-    bad = _np_volumes(V, T) <= floor
+    bad = (_np_volumes(V, T) if vol is None else vol) <= floor
     if not bad.any():
         return T, 0
     n_v = np.int64(len(V))
@@ -386,18 +399,19 @@ def _rows_exist(rows, table):
     return present[inv[len(table):]]
 
 
-def edge_split_pass(V, T, boundary_edges, floor: float = 0.0):
+def edge_split_pass(V, T, boundary_edges, floor: float = 0.0, vol=None):
     r"""Split, at its midpoint, the longest interior edge of each inverted tet.
 
     ``V`` (n, 3), ``T`` (m, 4), ``boundary_edges`` (k, 2): the surface's
-    edges, never split; tets of volume ``<= floor`` count as inverted. Every tet around a split edge
+    edges, never split; tets of volume ``<= floor`` (``vol``, if known) count
+    as inverted. Every tet around a split edge
     :math:`(u, w)` becomes the two tets with :math:`w`, resp. :math:`u`,
     replaced by the new vertex :math:`n + i` (orientations kept). Edges that
     share a tet are resolved by length. Returns the new ``T`` and the split
     edges ``(k, 2)``: new vertex ``n + i`` is the midpoint of row ``i``.
     """
     n_v = np.int64(len(V))
-    bad = np.nonzero(_np_volumes(V, T) <= floor)[0]
+    bad = np.nonzero((_np_volumes(V, T) if vol is None else vol) <= floor)[0]
     if len(bad) == 0:
         return T, np.zeros((0, 2), np.int64)
     boundary_keys = np.sort(boundary_edges.min(1) * n_v + boundary_edges.max(1))
