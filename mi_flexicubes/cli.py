@@ -165,7 +165,8 @@ def cmd_fit(args):
         summary.update({k: report["metrics"][k] for k in ("cd", "f1", "ecd", "ef1", "sa_lt_10deg_pct",
                                                            "non_manifold_edges", "non_manifold_vertices")})
     print(json.dumps(summary, indent=2))
-    print(f"wrote {os.path.join(args.out, 'mesh.ply')} and {os.path.join(args.out, 'metrics.json')}")
+    extra = f", {os.path.join(args.out, 'tets.msh')}" if report.get("tets") else ""
+    print(f"wrote {os.path.join(args.out, 'mesh.ply')}{extra} and {os.path.join(args.out, 'metrics.json')}")
     return 0
 
 
@@ -209,6 +210,8 @@ def main(argv=None):
                          "with the largest running image-loss gradient are split")
     fp.add_argument("--refine-fraction", dest="refine_fraction", type=float, default=None,
                     help="share of the surface cells split at each refinement (default 0.3)")
+    fp.add_argument("--tets", action="store_true", default=None,
+                    help="also write OUT/tets.msh, a tetrahedral mesh of the result (Gmsh MSH 2.2)")
     fp.add_argument("--out", required=True)
     fp.add_argument("--resume", action="store_true", help="continue the run saved in --out")
     args = p.parse_args(argv)

@@ -88,6 +88,9 @@ class FitConfig:
     refine_at: tuple = ()
     refine_fraction: float = 0.3  #: share of the surface cells split each time
     refine_window: int = 20  #: iterations of image-loss gradient averaged before each refinement
+    #: also write DIR/tets.msh: a tetrahedral mesh of the final shape's inside
+    #: (inference mode, repaired by ``untangle()``), in the reference's coordinates
+    tets: bool = False
 
 
 class RunError(ValueError):
@@ -286,6 +289,9 @@ class Reconstruction:
             raise RunError(f"refine_fraction: expected a number in (0, 1], got {cfg.refine_fraction}")
         if cfg.w_sdf > 0 and os.path.isdir(reference):
             raise RunError("w_sdf: the SDF loss needs a reference mesh, not images")
+        if cfg.tets and cfg.refine_at:
+            raise RunError("tets: tetrahedral output needs the uniform grid; on the octree of --refine-at "
+                           "it is not implemented")
         self._check_out(resume)
         try:
             self._start(resume)
@@ -346,6 +352,7 @@ class Reconstruction:
     def _run_id(self):
         cfg = asdict(self.cfg)
         cfg.pop("iters")
+        cfg.pop("tets")  # an extra output at the end, not part of the optimisation
         ref = os.path.abspath(self.reference)
         ident = _sha(ref) if os.path.isfile(ref) else ref
         # through JSON, as run.json stores it (tuples become lists)
@@ -637,11 +644,29 @@ class Reconstruction:
             report["metrics"] = mesh_metrics(vn, f, rv, rf) if len(f) else None
             report["reference_closed"] = self.closed
         report["mask_iou"] = iou
+        if self.cfg.tets:
+            report["tets"] = self._write_tets()
         _atomic_json(os.path.join(self.out, "metrics.json"), report)
         hist = np.asarray(self.history)
         np.savetxt(os.path.join(self.out, "losses.csv"), hist, delimiter=",",
                    header=",".join(report["history_columns"]), comments="")
         return report
+
+    def _write_tets(self):
+        """DIR/tets.msh from the final parameters (inference mode, untangled)."""
+        from .tetmesh import write_msh
+
+        sh = self.shape
+        with dr.suspend_grad():
+            tm = sh.fc.extract(sh.sdf, alpha=sh.alpha, beta=sh.beta, gamma=sh.gamma, deform=sh.deform,
+                               tetmesh=True)
+            inverted = int(np.sum(tm.signed_volumes().numpy() <= 0)) if tm.num_tets else 0
+            tu = tm.untangle()
+            v, t = tu.numpy()
+            left = int(np.sum(tu.signed_volumes().numpy() <= 0)) if tu.num_tets else 0
+        write_msh(os.path.join(self.out, "tets.msh"), v / self.scale + self.center, t)
+        return {"file": "tets.msh", "vertices": int(len(v)), "tets": int(len(t)),
+                "inverted_as_extracted": inverted, "inverted_after_untangle": left}
 
     def _mask_iou(self):
         ious = []

@@ -20,7 +20,7 @@ def small(**kw):
 
 
 def test_short_reconstruction_improves(tmp_path):
-    rec = Reconstruction(SPOT, str(tmp_path / "run"), small())
+    rec = Reconstruction(SPOT, str(tmp_path / "run"), small(tets=True))
     v0, f0 = rec.final_mesh()
     ref_v, ref_f = rec.ref_mesh
     cd0 = mesh_metrics((v0 - rec.center) * rec.scale, f0, ref_v, ref_f, n_points=20000)["cd"]
@@ -43,6 +43,17 @@ def test_short_reconstruction_improves(tmp_path):
     ref = trimesh.load(SPOT, force="mesh", process=False)
     mesh = trimesh.load(out / "mesh.ply", process=False)
     assert np.all(np.abs(mesh.bounds - ref.bounds) < 0.25 * (ref.bounds[1] - ref.bounds[0]).max())
+    # --tets: a tet mesh of the same shape, in the same coordinates, filling the mesh's volume
+    from mi_flexicubes.tetmesh import read_msh
+
+    tv, tt = read_msh(out / "tets.msh")
+    assert len(tt) == m["tets"]["tets"] > 0 and m["tets"]["file"] == "tets.msh"
+    a, b, c, d = (tv[tt[:, i]] for i in range(4))
+    vol = np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6
+    # (the tet mesh's surface may take the other diagonal in a few quads: docs/tetmesh.md)
+    assert vol.sum() == pytest.approx(mesh.volume, rel=1e-2)
+    assert int(np.sum(vol <= 0)) == m["tets"]["inverted_after_untangle"] <= m["tets"]["inverted_as_extracted"]
+    assert np.allclose(tv.min(0), mesh.bounds[0], atol=1e-4) and np.allclose(tv.max(0), mesh.bounds[1], atol=1e-4)
 
 
 def _params(out):
@@ -225,6 +236,9 @@ def test_refine_options_are_checked(tmp_path):
         Reconstruction(SPOT, str(tmp_path / "a"), small(refine_at=(30,)))
     with pytest.raises(RunError, match="refine_fraction"):
         Reconstruction(SPOT, str(tmp_path / "b"), small(refine_at=(5,), refine_fraction=0.0))
+    with pytest.raises(RunError, match="tets"):
+        Reconstruction(SPOT, str(tmp_path / "c"), small(refine_at=(5,), tets=True))
+    assert not (tmp_path / "c").exists()
 
 
 def test_split_backward_of_the_refinement_window_equals_one_backward():
