@@ -659,7 +659,7 @@ class Reconstruction:
         sh = self.shape
         with dr.suspend_grad():
             tm = sh.fc.extract(sh.sdf, alpha=sh.alpha, beta=sh.beta, gamma=sh.gamma, deform=sh.deform,
-                               tetmesh=True)
+                               tetmesh=True, untangle=False)
             inverted = int(np.sum(tm.signed_volumes().numpy() <= 0)) if tm.num_tets else 0
             tu = tm.untangle()
             v, t = tu.numpy()

@@ -85,7 +85,7 @@ class FlexiCubes:
 
     def extract(self, sdf, *, alpha=None, beta=None, gamma=None, deform=None, features=None,
                 training: bool = False, grad_func=None, weight_scale: float = 0.99,
-                qef_reg_scale: float = 1e-3, tetmesh: bool = False):
+                qef_reg_scale: float = 1e-3, tetmesh: bool = False, untangle: bool = True):
         """Extract the surface ``sdf = 0`` (inside where ``sdf < 0``).
 
         Args:
@@ -106,8 +106,11 @@ class FlexiCubes:
             qef_reg_scale: > 0, pull of the QEF towards the centroid.
             tetmesh: return a tetrahedral mesh of the inside instead
                 (:mod:`mi_flexicubes.tetmesh`); not with ``grad_func`` or ``features``.
-                On a deformed grid some tets can be inverted: its ``untangle()``
-                repairs them (:mod:`mi_flexicubes.untangle`).
+            untangle: with ``tetmesh``, repair the tets that deformation
+                inverted (:meth:`~mi_flexicubes.tetmesh.FlexiCubesTetMesh.untangle`,
+                :mod:`mi_flexicubes.untangle`; nothing to do, and no cost beyond a
+                check, where none is); ``False`` gives the construction as the
+                paper defines it.
 
         Returns:
             :class:`FlexiCubesMesh` (or :class:`~mi_flexicubes.tetmesh.FlexiCubesTetMesh`
@@ -135,7 +138,10 @@ class FlexiCubes:
             if tet is None:
                 return FlexiCubesTetMesh(vertices=mi.Point3f(), tets=mi.Vector4u(), num_surface_vertices=0,
                                          surface=surface)
-            return FlexiCubesTetMesh(surface=surface, **tet)
+            tm = FlexiCubesTetMesh(surface=surface, **tet)
+            if untangle and dr.any(tm.signed_volumes() <= 0)[0]:
+                tm = tm.untangle()
+            return tm
         out = extract_surface(g, inp, training=training, grad_func=grad_func,
                               qef_reg_scale=float(qef_reg_scale))
         return result_mesh(out, features is not None)

@@ -32,7 +32,8 @@ diagonal that keeps its pyramid positive where only one does (in training,
 its midpoint is put on that diagonal; :func:`~mi_flexicubes.extract.extract_surface`
 with ``apex_split``). Only a quad where neither diagonal does, or deformation
 that folds cells, leaves inverted tets (docs/tetmesh.md has the rates);
-:meth:`FlexiCubesTetMesh.untangle` (:mod:`mi_flexicubes.untangle`) repairs them.
+:meth:`FlexiCubesTetMesh.untangle` (:mod:`mi_flexicubes.untangle`), which
+``extract`` applies unless ``untangle=False``, repairs them.
 
 Export: Gmsh MSH 2.2 ASCII (:func:`write_msh`, :func:`read_msh`), which Gmsh,
 meshio and ParaView read.

@@ -87,7 +87,7 @@ def field_meshes(kind, res, sd, training, weighted, seeds=12):
             kw.update(alpha=rng.normal(0, 1, fc.n_cubes * 8).astype(np.float32),
                       beta=rng.normal(0, 1, fc.n_cubes * 12).astype(np.float32),
                       gamma=rng.normal(0, 1, fc.n_cubes).astype(np.float32))
-        yield fc.extract(s, tetmesh=True, training=training, **kw)
+        yield fc.extract(s, tetmesh=True, training=training, untangle=False, **kw)
 
 
 def reconstruction_meshes(res=48, iters=300):
@@ -101,7 +101,7 @@ def reconstruction_meshes(res=48, iters=300):
     fc = mf.FlexiCubes(res)
     for training in (False, True):
         yield fc.extract(c["p_sdf"], alpha=c["p_alpha"], beta=c["p_beta"], gamma=c["p_gamma"],
-                         deform=c["p_deform"], tetmesh=True, training=training)
+                         deform=c["p_deform"], tetmesh=True, training=training, untangle=False)
 
 
 def main():

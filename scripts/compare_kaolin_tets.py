@@ -51,7 +51,7 @@ def main():
         a = mf.from_kaolin_layout(R, sdf=d["sdf"], alpha=d["alpha"], beta=d["beta"], gamma=d["gamma"],
                                   deform=d["deform"])
         ours = fc.extract(a["sdf"], alpha=a["alpha"], beta=a["beta"], gamma=a["gamma"], deform=a["deform"],
-                          tetmesh=True)
+                          tetmesh=True, untangle=False)
         sv, sf = ours.surface.numpy()
         name = os.path.basename(path)[:-4].replace("kaolin_seed0_", "")
         k = measure(d["tet_infer_vertices"], d["tet_infer_faces"], d["weighted_infer_vertices"],
@@ -63,7 +63,7 @@ def main():
 
         bad = np.nonzero(tu.signed_volumes().numpy() <= 0)[0]
         u["note"] = f"{len(bad)} inverted, {near_self_intersection(tu, bad, 1.0 / R)} of them at a self-intersection"
-        plain = fc.extract(a["sdf"], tetmesh=True)
+        plain = fc.extract(a["sdf"], tetmesh=True, untangle=False)
         p = measure(*plain.numpy(), *plain.surface.numpy(), 1.0 / R)
         for who, m in (("kaolin tet_infer", k), ("ours, same weights", o), ("ours, same weights, untangle()", u),
                        ("ours, plain", p)):

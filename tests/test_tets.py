@@ -39,7 +39,7 @@ def tet_stats(tm, cell):
 def test_smooth_fields_give_a_conforming_filling(seed, training):
     r, s = _field(12, seed, "spheres")
     fc = mf.FlexiCubes(r)
-    st = tet_stats(fc.extract(s, tetmesh=True, training=training), float(fc.grid.cell.max()))
+    st = tet_stats(fc.extract(s, tetmesh=True, training=training, untangle=False), float(fc.grid.cell.max()))
     assert st["n"] > 0
     assert st["extra_boundary"] == 0 and st["missing_surface"] == 0  # boundary == surface
     assert st["overfull_faces"] == 0
@@ -50,6 +50,8 @@ def test_smooth_fields_give_a_conforming_filling(seed, training):
     # diagonal does could fold (measured: 2 tets of 26,672 on such blobs)
     neg = st["vol"][st["vol"] <= 0]
     assert len(neg) <= 0.001 * st["n"]
+    # by default those are repaired (untangle)
+    assert np.all(tet_stats(fc.extract(s, tetmesh=True, training=training), 1.0)["vol"] > 0)
 
 
 def test_sphere_tets_positive_in_training_mode():
@@ -71,13 +73,14 @@ def test_random_fields_conforming_through_c16_c18_c19(kind):
     for seed in range(5):
         r, s = _field(10, seed, kind)
         fc = mf.FlexiCubes(r)
-        st = tet_stats(fc.extract(s, tetmesh=True), float(fc.grid.cell.max()))
-        assert st["extra_boundary"] == 0 and st["missing_surface"] == 0
-        assert st["overfull_faces"] == 0
-        assert st["volume"] == pytest.approx(st["surface_volume"], rel=1e-5)
-        assert st["max_edge_cells"] < 3.0
-        # positive up to float32 rounding (binary fields give exactly flat pyramids)
-        assert np.all(st["vol"] > -1e-6 * float(np.prod(fc.grid.cell)))
+        for untangle in (False, True):
+            st = tet_stats(fc.extract(s, tetmesh=True, untangle=untangle), float(fc.grid.cell.max()))
+            assert st["extra_boundary"] == 0 and st["missing_surface"] == 0
+            assert st["overfull_faces"] == 0
+            assert st["volume"] == pytest.approx(st["surface_volume"], rel=1e-5)
+            assert st["max_edge_cells"] < 3.0
+            # positive up to float32 rounding (binary fields give exactly flat pyramids)
+            assert np.all(st["vol"] > -1e-6 * float(np.prod(fc.grid.cell)))
         inside = s < 0
         cases = np.zeros((10, 10, 10), int)
         for c, (ox, oy, oz) in enumerate(tables.CORNER_OFFSETS):
@@ -169,8 +172,10 @@ def test_untangle_makes_deformed_tets_positive():
         rng = np.random.default_rng(seed)
         d = mi.Float(rng.normal(0, sd, 3 * fc.n_vertices).astype(np.float32))
         dr.enable_grad(d)
-        tm = fc.extract(s, tetmesh=True, deform=d)
+        tm = fc.extract(s, tetmesh=True, deform=d, untangle=False)
         tu = tm.untangle()
+        if sd == 0.8:  # extract's default repairs the same way
+            assert np.all(tet_stats(fc.extract(s, tetmesh=True, deform=d), 1.0)["vol"] > 0)
         v0, _ = tm.numpy()
         v1, _ = tu.numpy()
         ns = tm.num_surface_vertices
