@@ -114,4 +114,19 @@ def extraction_inputs(n_vertices: int, n_cells: int, vertex_shape, cell_shape, *
         nf = feature_channels("features", features, nv, vs)
         inp["features"] = as_flat("features", features, nv, nf, vs)
         inp["n_features"] = nf
+    _check_finite({k: inp[k] for k in ("alpha", "beta", "gamma", "deform", "features") if inp[k] is not None})
     return inp
+
+
+def _check_finite(arrays: dict) -> None:
+    """Raise naming the first of ``arrays`` (name -> flat ``mi.Float``) that
+    holds NaN or Inf; the counts are evaluated together, one synchronisation."""
+    arrays = {k: v for k, v in arrays.items() if dr.width(v) > 0}
+    if not arrays:
+        return
+    counts = {k: dr.count(~dr.isfinite(dr.detach(v))) for k, v in arrays.items()}
+    dr.eval(*counts.values())
+    for name, c in counts.items():
+        bad = int(c[0] if dr.is_array_v(c) else c)
+        if bad > 0:
+            raise ValueError(f"{name}: expected finite values, found {bad} NaN or Inf")

@@ -73,6 +73,23 @@ def test_non_finite_sdf(fc, bad):
         fc.extract(s)
 
 
+@pytest.mark.parametrize("name", ["alpha", "beta", "gamma", "deform", "features"])
+def test_non_finite_weights_deformation_features(fc, name):
+    """NaN or Inf in any input is named, not turned into NaN vertices."""
+    n = {"alpha": 8 * fc.n_cubes, "beta": 12 * fc.n_cubes, "gamma": fc.n_cubes,
+         "deform": 3 * fc.n_vertices, "features": 2 * fc.n_vertices}[name]
+    x = np.zeros(n, np.float32)
+    x[3] = np.nan
+    if name == "features":
+        x = x.reshape(fc.n_vertices, 2)
+    with pytest.raises(ValueError, match=f"{name}.*NaN or Inf"):
+        fc.extract(_sphere(fc), **{name: x})
+    x = np.zeros_like(x)
+    x.flat[0] = np.inf
+    with pytest.raises(ValueError, match=f"{name}.*NaN or Inf"):
+        fc.extract(_sphere(fc), **{name: x}, tetmesh=name != "features")
+
+
 @pytest.mark.parametrize("ws", [0.0, 1.0, -0.5, 1.5, "0.9", None])
 def test_weight_scale_range(fc, ws):
     with pytest.raises(ValueError, match="weight_scale"):
