@@ -35,7 +35,7 @@ def _describe(shapes) -> str:
     return " or ".join(str(s) for s in dict.fromkeys(shapes))
 
 
-def as_flat(name: str, value, n: int, ch: int, grid_shape: tuple, *, check_finite: bool = False):
+def as_flat(name: str, value, n: int, ch: int, grid_shape: tuple):
     """Convert ``value`` to a flat ``mi.Float`` of width ``n * ch``."""
     shapes = _shapes(n, ch, grid_shape)
     if isinstance(value, mi.TensorXf):
@@ -62,10 +62,6 @@ def as_flat(name: str, value, n: int, ch: int, grid_shape: tuple, *, check_finit
         if arr.shape not in shapes:
             raise ValueError(f"{name}: expected shape {_describe(shapes)}, got {arr.shape}")
         flat = mi.Float(np.ascontiguousarray(arr).ravel())
-    if check_finite and dr.width(flat) > 0:
-        bad = dr.count(~dr.isfinite(dr.detach(flat)))
-        if int(bad[0] if dr.is_array_v(bad) else bad) > 0:
-            raise ValueError(f"{name}: expected finite values, found {int(bad[0] if dr.is_array_v(bad) else bad)} NaN or Inf")
     return flat
 
 
@@ -103,7 +99,7 @@ def extraction_inputs(n_vertices: int, n_cells: int, vertex_shape, cell_shape, *
     ``mi.Float`` or None), ``n_features`` and ``weight_scale``."""
     nv, nc, vs, cs = n_vertices, n_cells, vertex_shape, cell_shape
     inp = dict(
-        sdf=as_flat("sdf", sdf, nv, 1, vs, check_finite=True),
+        sdf=as_flat("sdf", sdf, nv, 1, vs),
         alpha=None if alpha is None else as_flat("alpha", alpha, nc, 8, cs),
         beta=None if beta is None else as_flat("beta", beta, nc, 12, cs),
         gamma=None if gamma is None else as_flat("gamma", gamma, nc, 1, cs),
@@ -114,7 +110,7 @@ def extraction_inputs(n_vertices: int, n_cells: int, vertex_shape, cell_shape, *
         nf = feature_channels("features", features, nv, vs)
         inp["features"] = as_flat("features", features, nv, nf, vs)
         inp["n_features"] = nf
-    _check_finite({k: inp[k] for k in ("alpha", "beta", "gamma", "deform", "features") if inp[k] is not None})
+    _check_finite({k: inp[k] for k in ("sdf", "alpha", "beta", "gamma", "deform", "features") if inp[k] is not None})
     return inp
 
 
