@@ -72,35 +72,33 @@ def repair(V, T, num_surface_vertices, surface_faces, iterations=200, target=0.0
     tau = target * mean_vol
     f = np.asarray(surface_faces, np.int64)
     boundary = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    # volumes at or below `floor` count as inverted (computed in float64 from
-    # the float32 coordinates the mesh will have)
-    floor = 0.0
+    # a tet counts as inverted where its volume, computed in float64 from the
+    # float32 coordinates the mesh will have, is <= 0
     splits = []
-    best = (int(np.sum(vol <= floor)), V, T, 0)  # the state with the fewest inverted tets
+    best = (_n_inverted(vol), V, T, 0)  # the state with the fewest inverted tets
     for _ in range(rounds):
-        n_bad = int(np.sum(vol <= floor))
+        n_bad = _n_inverted(vol)
         if n_bad == 0:
             break
-        V, vol = _moved(V, _smooth_near(V, V0, T, ns, vol, iterations, h, tau, max_move * edge, floor), T, vol)
-        V, vol = _moved(V, _place_vertices(V, V0, T, ns, floor, max_move * edge, vol), T, vol)
+        V, vol = _moved(V, _smooth_near(V, V0, T, ns, vol, iterations, h, tau, max_move * edge), T, vol)
+        V, vol = _moved(V, _place_vertices(V, V0, T, ns, max_move * edge, vol), T, vol)
         changed = 0
-        if flips and np.any(vol <= floor):
-            T, changed = edge_removal_pass(V, T, floor, ns, vol)
+        if flips and np.any(vol <= 0):
+            T, changed = edge_removal_pass(V, T, ns, vol)
             if changed:
                 vol = _np_volumes(V, T)
-        if changed == 0 and int(np.sum(vol <= floor)) < best[0]:
-            best = (int(np.sum(vol <= floor)), V, T, len(splits))
-        if steiner and changed == 0 and np.any(vol <= floor):
-            T, pairs = edge_split_pass(V, T, boundary, floor, vol)
-            if len(pairs):
-                mid = (0.5 * (V[pairs[:, 0]] + V[pairs[:, 1]])).astype(np.float32).astype(np.float64)
-                V, V0 = np.concatenate([V, mid]), np.concatenate([V0, mid])
-                splits.append(pairs)
-                changed = len(pairs)
-                vol = _np_volumes(V, T)
-        if int(np.sum(vol <= floor)) < best[0]:
-            best = (int(np.sum(vol <= floor)), V, T, len(splits))
-        if changed == 0 and int(np.sum(vol <= floor)) >= n_bad:
+        if changed == 0:
+            best = _fewer_inverted(best, vol, V, T, len(splits))  # before any split of this round
+            if steiner and np.any(vol <= 0):
+                T, pairs = edge_split_pass(V, T, boundary, vol)
+                if len(pairs):
+                    mid = (0.5 * (V[pairs[:, 0]] + V[pairs[:, 1]])).astype(np.float32).astype(np.float64)
+                    V, V0 = np.concatenate([V, mid]), np.concatenate([V0, mid])
+                    splits.append(pairs)
+                    changed = len(pairs)
+                    vol = _np_volumes(V, T)
+        best = _fewer_inverted(best, vol, V, T, len(splits))
+        if changed == 0 and _n_inverted(vol) >= n_bad:
             break
     # splits can leave more inverted tets than they started from
     n_bad, V, T, n_splits = best
@@ -108,12 +106,22 @@ def repair(V, T, num_surface_vertices, surface_faces, iterations=200, target=0.0
     for _ in range(3):
         if n_bad == 0:
             break
-        V = _place_vertices(V, V0[:len(V)], T, ns, floor, max_move * edge)
-        n_now = int(np.sum(_np_volumes(V, T) <= floor))
+        V = _place_vertices(V, V0[:len(V)], T, ns, max_move * edge)
+        n_now = _n_inverted(_np_volumes(V, T))
         if n_now >= n_bad:
             break
         n_bad = n_now
     return V, T, splits[:n_splits]
+
+
+def _n_inverted(vol) -> int:
+    return int(np.sum(vol <= 0))
+
+
+def _fewer_inverted(best, vol, V, T, n_splits):
+    """``best`` or, if it has fewer inverted tets, the state ``(V, T, n_splits)``."""
+    n = _n_inverted(vol)
+    return (n, V, T, n_splits) if n < best[0] else best
 
 
 def _moved(V, V_new, T, vol):
@@ -128,12 +136,12 @@ def _moved(V, V_new, T, vol):
     return V_new, vol
 
 
-def _smooth_near(V, V0, T, ns, vol, iterations, h, tau, max_move, floor=0.0):
+def _smooth_near(V, V0, T, ns, vol, iterations, h, tau, max_move):
     r"""Smoothing (see :meth:`FlexiCubesTetMesh.untangle`) restricted to the
-    interior vertices of inverted tets (volume ``<= floor``) and their
+    interior vertices of inverted tets (volume ``<= 0``) and their
     interior neighbours, over the tets around them. ``V``, ``V0`` (n, 3),
     ``T`` (m, 4) numpy; returns the new ``V``."""
-    low = vol <= floor
+    low = vol <= 0
     if not low.any() or iterations == 0:
         return V
     n_v = len(V)
@@ -156,7 +164,7 @@ def _smooth_near(V, V0, T, ns, vol, iterations, h, tau, max_move, floor=0.0):
     return out
 
 
-def _place_vertices(V, V0, T, ns, floor, radius, vol=None):
+def _place_vertices(V, V0, T, ns, radius, vol=None):
     r"""Optimal placement of single vertices (after Freitag and Plassmann's
     untangling): for each interior vertex of an inverted tet, with the
     others fixed, every tet of its star has :math:`6V_t(x) = g_t \cdot x + b_t`
@@ -176,8 +184,7 @@ def _place_vertices(V, V0, T, ns, floor, radius, vol=None):
     from scipy.optimize import linprog
 
     vol = _np_volumes(V, T) if vol is None else vol
-    bad = vol <= floor
-    cand = np.unique(T[bad].ravel())
+    cand = np.unique(T[vol <= 0].ravel())
     cand = cand[cand >= ns]
     if len(cand) == 0:
         return V
@@ -210,7 +217,7 @@ def _place_vertices(V, V0, T, ns, floor, radius, vol=None):
         res.x[:3] = c0 + radius * res.x[:3]
         x = res.x[:3].astype(np.float32).astype(np.float64)
         new = G @ x + B
-        n_new, n_old = np.sum(new <= 6.0 * floor), np.sum(six_v <= 6.0 * floor)
+        n_new, n_old = np.sum(new <= 0), np.sum(six_v <= 0)
         if n_new < n_old or (n_new == n_old and new.min() > six_v.min()):
             V[a] = x
     return V
@@ -254,7 +261,7 @@ def _np_volumes(V, T):
     return np.einsum("...j,...j->...", b - a, np.cross(c - a, d - a)) / 6.0
 
 
-def edge_removal_pass(V, T, floor: float = 0.0, num_fixed: int = 0, vol=None):
+def edge_removal_pass(V, T, num_fixed: int = 0, vol=None):
     r"""One pass of edge removal around the edges of inverted tets.
 
     ``V`` (n, 3) float, ``T`` (m, 4) int. For each edge :math:`(e_0, e_1)` of
@@ -264,13 +271,13 @@ def edge_removal_pass(V, T, floor: float = 0.0, num_fixed: int = 0, vol=None):
     :math:`(e_0, t)` and :math:`(e_1, \bar t)` over the triangles :math:`t`
     of a triangulation of the ring (one for 3 points; two for 4, of which the
     better is taken), where the smallest volume grows. Stars that share a tet
-    are resolved by the larger gain. Tets of volume ``<= floor`` count as
+    are resolved by the larger gain. Tets of volume ``<= 0`` count as
     inverted; a flip may not create an inverted tet whose vertices are all
     among the first ``num_fixed`` (surface vertices: smoothing could never
     repair it). Whole-array numpy; returns the new ``T`` and the number of
     edges removed. ``vol``: the tets' volumes, if known.
     """
-    bad = (_np_volumes(V, T) if vol is None else vol) <= floor
+    bad = (_np_volumes(V, T) if vol is None else vol) <= 0
     if not bad.any():
         return T, 0
     n_v = np.int64(len(V))
@@ -333,7 +340,7 @@ def edge_removal_pass(V, T, floor: float = 0.0, num_fixed: int = 0, vol=None):
                 cand_t.append(np.stack([e1, R[:, l], R[:, j], R[:, i]], 1))
             cand_t = np.stack(cand_t, 1)  # (S, 2 (k - 2), 4)
             cv = _np_volumes(V, cand_t)
-            stuck = np.any(np.all(cand_t < num_fixed, 2) & (cv <= floor), 1)
+            stuck = np.any(np.all(cand_t < num_fixed, 2) & (cv <= 0), 1)
             mn = np.where(stuck, -np.inf, cv.min(1))
             if diag is not None:
                 d = np.sort(R[:, list(diag)], 1)
@@ -399,11 +406,11 @@ def _rows_exist(rows, table):
     return present[inv[len(table):]]
 
 
-def edge_split_pass(V, T, boundary_edges, floor: float = 0.0, vol=None):
+def edge_split_pass(V, T, boundary_edges, vol=None):
     r"""Split, at its midpoint, the longest interior edge of each inverted tet.
 
     ``V`` (n, 3), ``T`` (m, 4), ``boundary_edges`` (k, 2): the surface's
-    edges, never split; tets of volume ``<= floor`` (``vol``, if known) count
+    edges, never split; tets of volume ``<= 0`` (``vol``, if known) count
     as inverted. Every tet around a split edge
     :math:`(u, w)` becomes the two tets with :math:`w`, resp. :math:`u`,
     replaced by the new vertex :math:`n + i` (orientations kept). Edges that
@@ -411,7 +418,7 @@ def edge_split_pass(V, T, boundary_edges, floor: float = 0.0, vol=None):
     edges ``(k, 2)``: new vertex ``n + i`` is the midpoint of row ``i``.
     """
     n_v = np.int64(len(V))
-    bad = np.nonzero((_np_volumes(V, T) if vol is None else vol) <= floor)[0]
+    bad = np.nonzero((_np_volumes(V, T) if vol is None else vol) <= 0)[0]
     if len(bad) == 0:
         return T, np.zeros((0, 2), np.int64)
     boundary_keys = np.sort(boundary_edges.min(1) * n_v + boundary_edges.max(1))

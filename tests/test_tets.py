@@ -274,9 +274,9 @@ def test_vertex_placement_moves_a_vertex_back_into_its_star():
     V_out = V.copy()
     V_out[8] = [1.3, 0.5, 0.5]
     assert (_np_volumes(V_out, T) <= 0).sum() >= 2
-    V_fixed = _place_vertices(V_out, V_out.copy(), T, 8, 0.0, 0.6)
+    V_fixed = _place_vertices(V_out, V_out.copy(), T, 8, 0.6)
     assert _np_volumes(V_fixed, T).min() > 0
     assert np.array_equal(V_fixed[:8], V[:8])
     # within 0.2 of (1.3, 0.5, 0.5) the cube cannot be reached: nothing moves
-    V_far = _place_vertices(V_out, V_out.copy(), T, 8, 0.0, 0.2)
+    V_far = _place_vertices(V_out, V_out.copy(), T, 8, 0.2)
     assert (_np_volumes(V_far, T) <= 0).sum() <= (_np_volumes(V_out, T) <= 0).sum()
