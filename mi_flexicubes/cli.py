@@ -203,6 +203,11 @@ def main(argv=None):
     fp.add_argument("--init", default=None, help="sphere (default), random, or an SDF/mesh file")
     fp.add_argument("--w-sdf", dest="w_sdf", type=float, default=None,
                     help="weight of the SDF loss against a closed reference mesh (paper: 2000; default off)")
+    fp.add_argument("--sdf-loss", dest="sdf_loss", choices=["mesh", "grid"], default=None,
+                    help="what the SDF loss measures: the interpolated grid SDF (grid, the default) or the "
+                         "signed distance to the extracted mesh (mesh, as the paper's benchmark code)")
+    fp.add_argument("--sdf-samples", dest="sdf_samples", type=int, default=None,
+                    help="SDF-loss points per iteration with --sdf-loss mesh (default 1000)")
     fp.add_argument("--no-depth", dest="depth", action="store_false", default=None)
     fp.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=None)
     fp.add_argument("--refine-at", dest="refine_at", type=int, nargs="+", default=None,

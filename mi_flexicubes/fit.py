@@ -18,10 +18,18 @@ match the references:
   differ in sign against the other end's sign (the FlexiCubes sign
   regulariser), weight decaying linearly from 0.2 to 0.01 over the first
   quarter of the iterations;
-* ``L_w``: mean squared raw alpha, beta and gamma (keeps weights near 1);
-* ``L_sdf`` (optional, closed reference meshes only): squared difference of
-  the grid SDF, trilinearly interpolated, and the reference SDF at random
-  points (the paper's benchmark used weight 2000).
+* ``L_w``: mean absolute raw (pre-activation) alpha and beta, as in the
+  paper's benchmark (weight 0.1; keeps the weights near 1 where the images
+  do not ask otherwise);
+* ``L_sdf`` (optional, closed reference meshes only): mean squared
+  difference of a predicted SDF and the reference SDF at random points (the
+  paper's benchmark used weight 2000). ``sdf_loss='grid'`` (default) predicts
+  with the grid SDF, trilinearly interpolated (20k points per iteration);
+  ``'mesh'`` with the signed distance to the extracted training mesh
+  (:mod:`.closest_point`, sign by ray parity in the scene), as the paper's
+  benchmark code does, at ``sdf_samples`` points (1000: half uniform in the
+  box, half surface samples moved by N(0, 0.05^2)); its gradient reaches the
+  parameters through the mesh vertices.
 
 Each iteration renders a random subset of the views. Every view's backward
 pass accumulates into the (detached) vertex buffer; one surrogate backward
@@ -51,7 +59,9 @@ import mitsuba as mi
 import numpy as np
 
 from . import render as R
+from .closest_point import point_mesh_distance
 from .extract import vertex_coords
+from .mesh_sdf import inside_scene
 from .shape import PARAMS
 
 
@@ -75,8 +85,14 @@ class FitConfig:
     w_dev: float = 0.5
     w_sign_start: float = 0.2
     w_sign_end: float = 0.01
-    w_weights: float = 1e-4
+    w_weights: float = 0.1  #: weight of the mean |raw alpha, beta| (the paper's benchmark: 0.1)
     w_sdf: float = 0.0  #: SDF loss weight (0 = off; the paper's benchmark: 2000)
+    #: what the SDF loss compares with the reference's SDF: 'grid', the
+    #: trilinearly interpolated grid SDF at 20k points per iteration; 'mesh',
+    #: the signed distance to the extracted (training) mesh, as the paper's
+    #: benchmark code does, at ``sdf_samples`` points
+    sdf_loss: str = "grid"
+    sdf_samples: int = 1000  #: SDF-loss points per iteration with sdf_loss 'mesh' (half uniform, half near the surface)
     init: str = "sphere"
     checkpoint_every: int = 100
     snapshot_every: int = 50
@@ -289,6 +305,10 @@ class Reconstruction:
             raise RunError(f"refine_fraction: expected a number in (0, 1], got {cfg.refine_fraction}")
         if cfg.w_sdf > 0 and os.path.isdir(reference):
             raise RunError("w_sdf: the SDF loss needs a reference mesh, not images")
+        if cfg.sdf_loss not in ("mesh", "grid"):
+            raise RunError(f"sdf_loss: expected 'mesh' or 'grid', got {cfg.sdf_loss!r}")
+        if not (isinstance(cfg.sdf_samples, int) and 2 <= cfg.sdf_samples <= 30000):
+            raise RunError(f"sdf_samples: expected an integer in [2, 30000], got {cfg.sdf_samples!r}")
         if cfg.tets and cfg.refine_at:
             raise RunError("tets: tetrahedral output needs the uniform grid; on the octree of --refine-at "
                            "it is not implemented")
@@ -488,17 +508,12 @@ class Reconstruction:
         # the octree's constrained SDF, once for the sign regulariser and the SDF loss
         s_c = None if octree is None else octree.constrained(sdf)[0]
         l_sign = sign_regularizer(self.shape.fc, sdf, octree, s_c)
-        l_w = sum(dr.mean(dr.square(self.opt[f"object.{k}"])) for k in ("alpha", "beta", "gamma"))
+        a, b = self.opt["object.alpha"], self.opt["object.beta"]
+        l_w = (dr.sum(dr.abs(a)) + dr.sum(dr.abs(b))) / dr.opaque(mi.Float, dr.width(a) + dr.width(b))
         reg = cfg.w_dev * l_dev + w_sign * l_sign + cfg.w_weights * l_w
         l_sdf = 0.0
         if cfg.w_sdf > 0:
-            pick = rng.choice(len(self.sdf_pts), size=min(20000, len(self.sdf_pts)), replace=False)
-            if octree is None:
-                p = mi.Point3f(*self.sdf_pts[pick].T.astype(np.float32))
-                pred = trilinear(self.shape.fc, sdf, p)
-            else:
-                pred = self._octree_trilinear(octree, s_c, pick)
-            ls = dr.mean(dr.square(pred - mi.Float(self.sdf_vals[pick])))
+            ls = self._sdf_loss(rng, result, sdf, octree, s_c)
             reg = reg + cfg.w_sdf * ls
             l_sdf = float(ls[0])
         if self._tracking(it):
@@ -558,7 +573,33 @@ class Reconstruction:
         return sum((dr.gather(mi.Float, w, idx) * dr.gather(mi.Float, s, dr.gather(mi.UInt32, c, idx))
                     for c, w in zip(corners, weights)), mi.Float(0))
 
+    def _sdf_loss(self, rng, result, sdf, octree, s_c):
+        """Mean squared difference of the predicted and the reference SDF at
+        random points of the pool (see :meth:`_sdf_points`)."""
+        cfg = self.cfg
+        if cfg.sdf_loss == "mesh":
+            half = len(self.sdf_pts) // 2
+            k = cfg.sdf_samples // 2
+            pick = np.concatenate([rng.choice(half, size=k, replace=False),
+                                   half + rng.choice(len(self.sdf_pts) - half, size=cfg.sdf_samples - k,
+                                                     replace=False)])
+            p = mi.Point3f(*self.sdf_pts[pick].T.astype(np.float32))
+            d = point_mesh_distance(result.vertices, result.faces, p)
+            pred = dr.select(inside_scene(self.scene, p), -d, d)
+        else:
+            pick = rng.choice(len(self.sdf_pts), size=min(20000, len(self.sdf_pts)), replace=False)
+            if octree is None:
+                p = mi.Point3f(*self.sdf_pts[pick].T.astype(np.float32))
+                pred = trilinear(self.shape.fc, sdf, p)
+            else:
+                pred = self._octree_trilinear(octree, s_c, pick)
+        return dr.mean(dr.square(pred - mi.Float(self.sdf_vals[pick])))
+
     def _sdf_points(self):
+        """The pool of SDF-loss points and the reference's SDF there. 'mesh'
+        (as the paper's benchmark): 30k uniform in [-1, 1]^3, then 30k surface
+        samples moved by N(0, 0.05^2) per axis; 'grid': 40k surface samples
+        moved by N(0, 0.02^2), then 20k uniform."""
         from .mesh_sdf import signed_distance
 
         v, f = self.ref_mesh
@@ -566,10 +607,13 @@ class Reconstruction:
         import trimesh
 
         tm = trimesh.Trimesh(vertices=v, faces=f, process=False)
-        near, _ = trimesh.sample.sample_surface(tm, 40000, seed=self.cfg.seed)
-        near = near + rng.normal(0, 0.02, near.shape)
-        box = rng.uniform(-1, 1, (20000, 3))
-        self.sdf_pts = np.clip(np.concatenate([near, box]), -0.999, 0.999)
+        mesh_mode = self.cfg.sdf_loss == "mesh"
+        n_near, sigma, n_box = (30000, 0.05, 30000) if mesh_mode else (40000, 0.02, 20000)
+        near, _ = trimesh.sample.sample_surface(tm, n_near, seed=self.cfg.seed)
+        near = near + rng.normal(0, sigma, near.shape)
+        box = rng.uniform(-1, 1, (n_box, 3))
+        pts = [box, near] if mesh_mode else [near, box]
+        self.sdf_pts = np.clip(np.concatenate(pts), -0.999, 0.999)
         self.sdf_vals = signed_distance(v, f, self.sdf_pts).astype(np.float32)
 
     def snapshot(self, it):

@@ -35,16 +35,28 @@ def _scene(vertices, faces):
 
 def inside(vertices, faces, points, max_hits: int = 64) -> np.ndarray:
     """(n,) bool: whether each point is inside the closed mesh (parity, 3 axes)."""
-    scene = _scene(vertices, faces)
     pts = np.asarray(points, np.float32)
-    votes = np.zeros(len(pts), np.int32)
+    o = mi.Point3f(pts[:, 0], pts[:, 1], pts[:, 2])
+    return inside_scene(_scene(vertices, faces), o, max_hits).numpy()
+
+
+def inside_scene(scene: mi.Scene, points: mi.Point3f, max_hits: int = 64) -> mi.Bool:
+    """(n,) whether each point is inside the closed surface of ``scene``'s
+    shapes: an odd number of crossings along a ray, in the majority of the
+    three axis directions (detached; one ray cast per crossing found)."""
+    with dr.suspend_grad():
+        return _inside_scene(scene, dr.detach(points), max_hits)
+
+
+def _inside_scene(scene, points, max_hits):
+    votes = mi.UInt32(0)
     for axis in range(3):
         d = [0.0, 0.0, 0.0]
         d[axis] = 1.0
-        o = mi.Point3f(pts[:, 0], pts[:, 1], pts[:, 2])
         direction = mi.Vector3f(*d)
+        o = mi.Point3f(points)
         count = mi.UInt32(0)
-        active = mi.Bool(True)
+        active = dr.full(mi.Bool, True, dr.width(points))
         for _ in range(max_hits):
             si = scene.ray_intersect(mi.Ray3f(o, direction), active)
             hit = active & si.is_valid()
@@ -53,7 +65,7 @@ def inside(vertices, faces, points, max_hits: int = 64) -> np.ndarray:
             active = hit
             if not dr.any(active):
                 break
-        votes += (count.numpy() & 1).astype(np.int32)
+        votes += count & 1
     return votes >= 2
 
 

@@ -137,8 +137,11 @@ def quality(mesh, iters, w_sdf, views=8, batch=4, run_dir=None):
 
     run_dir = run_dir or os.path.join(tempfile.mkdtemp(), "run")
     t = time.perf_counter()
+    # a run already in --runs (same options, else fit refuses) is continued
+    # from its checkpoint, or only finished again if it was complete
     rep = fit(mesh, run_dir, FitConfig(res=64, iters=iters, views=views, batch=batch,
-                                       image_size=128, w_sdf=w_sdf), progress=False)
+                                       image_size=128, w_sdf=w_sdf), progress=False,
+              resume=os.path.isdir(run_dir))
     rep["seconds"] = time.perf_counter() - t
     return rep
 
@@ -229,7 +232,7 @@ def main():
     ap.add_argument("--batch", type=int, default=4, help="views rendered per iteration (default 4)")
     ap.add_argument("--runs", default=None,
                     help="keep the quality runs in this folder (one sub-folder per mesh and setting; default: "
-                         "temporary folders)")
+                         "temporary folders); runs already there are resumed (finished ones only re-measured)")
     ap.add_argument("--rescore", action="store_true",
                     help="no fitting: measure the finished runs in --runs again with the current metrics")
     ap.add_argument("--calibration", action="store_true",

@@ -176,6 +176,41 @@ def test_sdf_loss_on_a_closed_mesh(tmp_path):
     assert report["reference_closed"] is True and hist[6] > 0
 
 
+def test_mesh_sdf_loss_is_the_signed_distance_to_the_extracted_mesh(tmp_path):
+    """The 'mesh' SDF loss compares the reference SDF with the signed distance
+    to the training mesh being optimised (exact distance, parity sign), and
+    its gradient alone (no image loss) moves the surface towards the reference."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from mi_flexicubes.closest_point import closest_barycentrics
+    from mi_flexicubes.mesh_sdf import inside
+
+    cfg = small(iters=25, w_sdf=2000.0, w_mask=0.0, depth=False, w_dev=0.0, w_sign_start=0.0, w_sign_end=0.0,
+                lr_sdf=0.01, snapshot_every=0, sdf_loss="mesh", sdf_samples=400)
+    rec = Reconstruction(SPOT, str(tmp_path / "m"), cfg)
+    assert len(rec.sdf_pts) == 60000
+    rec.params.update(rec.opt)
+    V, F = rec.shape.result.numpy()
+    ls = rec._sdf_loss(np.random.default_rng(0), rec.shape.result, rec.opt["object.sdf"], None, None)
+    # the same loss, computed by brute force over all triangles
+    rng = np.random.default_rng(0)
+    half = len(rec.sdf_pts) // 2
+    pick = np.concatenate([rng.choice(half, 200, replace=False), half + rng.choice(half, 200, replace=False)])
+    P = rec.sdf_pts[pick].astype(np.float64)
+    pi, ti = np.repeat(np.arange(len(P)), len(F)), np.tile(np.arange(len(F)), len(P))
+    q = mi.Point3f(*P[pi].T.astype(np.float32))
+    a, b, c = [mi.Point3f(*V[F[ti, k]].T) for k in range(3)]
+    v, w = closest_barycentrics(q, a, b, c)
+    d = np.sqrt(dr.squared_norm(q - (a + (b - a) * v + (c - a) * w)).numpy().reshape(len(P), len(F)).min(1))
+    pred = np.where(inside(V, F, P), -d, d)
+    want = np.mean((pred - rec.sdf_vals[pick]) ** 2)
+    assert abs(float(ls[0]) - want) < 1e-3 * want
+    rec.run(progress=False)
+    hist = np.asarray(rec.history)
+    assert np.mean(hist[-5:, 6]) < 0.7 * np.mean(hist[:5, 6])
+
+
 def test_cli_fit_reports_errors(tmp_path, capsys):
     from mi_flexicubes.cli import main
 
@@ -245,6 +280,10 @@ def test_refine_options_are_checked(tmp_path):
     with pytest.raises(RunError, match="tets"):
         Reconstruction(SPOT, str(tmp_path / "c"), small(refine_at=(5,), tets=True))
     assert not (tmp_path / "c").exists()
+    with pytest.raises(RunError, match="sdf_loss"):
+        Reconstruction(SPOT, str(tmp_path / "d"), small(w_sdf=1.0, sdf_loss="points"))
+    with pytest.raises(RunError, match="sdf_samples"):
+        Reconstruction(SPOT, str(tmp_path / "e"), small(w_sdf=1.0, sdf_samples=0))
 
 
 def test_split_backward_of_the_refinement_window_equals_one_backward():
@@ -283,7 +322,7 @@ def test_split_backward_of_the_refinement_window_equals_one_backward():
 def test_refinement_with_the_sdf_loss_and_depth(tmp_path):
     """After a refinement the SDF loss interpolates in the octree's leaves and
     the sign regulariser runs over its edges; with depth on."""
-    cfg = small(iters=12, refine_at=(5,), refine_window=3, w_sdf=2000.0, snapshot_every=0)
+    cfg = small(iters=12, refine_at=(5,), refine_window=3, w_sdf=2000.0, sdf_loss="grid", snapshot_every=0)
     rec = Reconstruction(SPOT, str(tmp_path / "r"), cfg)
     rec.run(progress=False)
     hist = np.asarray(rec.history)
