@@ -665,6 +665,9 @@ class Reconstruction:
     def finish(self):
         import trimesh
 
+        # the shape still holds the parameters the last step started from (or,
+        # for a finished run resumed, its initial ones): take the final ones
+        self.params.update(self.opt)
         v, f = self._set_mesh(training=False).numpy()  # the final mesh, also rendered below
         v = v / self.scale + self.center
         tm = trimesh.Trimesh(vertices=v, faces=f, process=False)

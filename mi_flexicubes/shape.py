@@ -97,7 +97,10 @@ class MeshAdapter:
         written last, when that write happened outside a scene-level
         ``params.update()`` (``key``: the mesh's ``vertex_positions`` key in
         ``scene_params``)."""
-        scene_params[key] = self.mesh.vertex_positions_buffer()
+        # marked dirty explicitly: assigning the buffer the parameters already
+        # point to is a no-op in ``SceneParameters``, and the scene would keep
+        # an acceleration structure over the previous mesh's buffers
+        scene_params.set_dirty(key)
         scene_params.update()
 
 

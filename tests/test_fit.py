@@ -90,6 +90,34 @@ def test_resume_reproduces_an_uninterrupted_run(tmp_path):
     assert not np.allclose(p_mid["p_sdf"], pb["p_sdf"])  # it did continue
 
 
+def test_final_mesh_is_that_of_the_final_parameters_and_a_finished_run_resumes(tmp_path):
+    """mesh.ply is the inference mesh of the parameters in the last
+    checkpoint (after the last Adam step); resuming a finished run writes the
+    same outputs again instead of failing (it used to crash in the renders:
+    the scene kept its acceleration structure over freed buffers)."""
+    import mitsuba as mi
+    import trimesh
+
+    import mi_flexicubes as mf
+    from mi_flexicubes.fit import load_reference_mesh
+
+    cfg = small(iters=6, checkpoint_every=3, snapshot_every=0)
+    rep = fit(SPOT, str(tmp_path / "a"), cfg, progress=False)
+    p, it = _params(tmp_path / "a")
+    assert it == 5
+    rv, rf, scale, center = load_reference_mesh(SPOT)
+    fc = mf.FlexiCubes(cfg.res)
+    m = fc.extract(mi.Float(p["p_sdf"]), alpha=mi.Float(p["p_alpha"]), beta=mi.Float(p["p_beta"]),
+                   gamma=mi.Float(p["p_gamma"]), deform=mi.Float(p["p_deform"]), training=False)
+    v, f = m.numpy()
+    tm = trimesh.load(str(tmp_path / "a" / "mesh.ply"), process=False)
+    assert len(tm.faces) == len(f)
+    assert np.allclose(np.sort((np.asarray(tm.vertices) - center) * scale, axis=0), np.sort(v, axis=0), atol=1e-5)
+    again = fit(SPOT, str(tmp_path / "a"), cfg, resume=True, progress=False)
+    assert again["faces"] == rep["faces"] and again["metrics"]["cd"] == pytest.approx(rep["metrics"]["cd"])
+    assert again["mask_iou"] == pytest.approx(rep["mask_iou"])
+
+
 def test_reconstruction_from_images(tmp_path):
     first = tmp_path / "first"
     rec = Reconstruction(SPOT, str(first), small(iters=1))
