@@ -42,7 +42,9 @@ from __future__ import annotations
 import numpy as np
 
 
-def _sample(v, f, n, seed):
+def sample_surface(v, f, n: int, seed: int = 0):
+    """``(points (n, 3), normals (n, 3))``: ``n`` points uniformly by area
+    on the mesh ``(v (V, 3), f (F, 3))`` and their triangles' unit normals."""
     import trimesh
 
     tm = trimesh.Trimesh(vertices=v, faces=f, process=False)
@@ -216,8 +218,8 @@ def mesh_metrics(v, f, v_ref, f_ref, n_points: int = 100_000, tau: float = 0.003
     v_ref = np.asarray(v_ref, np.float64)
     center, scale = normalization(v_ref) if normalize else (np.zeros(3), 1.0)
     vn, vrn = (v - center) * scale, (v_ref - center) * scale
-    pa, na = _sample(vn, f, n_points, seed)
-    pb, nb = _sample(vrn, f_ref, n_points, seed + 1)
+    pa, na = sample_surface(vn, f, n_points, seed)
+    pb, nb = sample_surface(vrn, f_ref, n_points, seed + 1)
     da, ja = cKDTree(pb).query(pa)
     db, _ = cKDTree(pa).query(pb)
     out = dict(normalize=normalize, scale=float(scale),

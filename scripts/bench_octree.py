@@ -52,8 +52,8 @@ def surface_cd(v, f, v_ref, f_ref, n=100_000):
     from mi_flexicubes import metrics
     from mi_flexicubes.mesh_sdf import signed_distance
 
-    pa, _ = metrics._sample(v, f, n, 0)
-    pb, _ = metrics._sample(v_ref, f_ref, n, 1)
+    pa, _ = metrics.sample_surface(v, f, n, 0)
+    pb, _ = metrics.sample_surface(v_ref, f_ref, n, 1)
     da = signed_distance(v_ref, f_ref, pa)
     db = signed_distance(v, f, pb)
     return float(np.mean(da ** 2) + np.mean(db ** 2))
