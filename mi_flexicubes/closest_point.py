@@ -19,7 +19,8 @@ box_b) <= U`` can hold its closest triangle; those (point, bucket) pairs are
 compressed, expanded to (point, triangle) pairs by a prefix sum, and each
 point keeps the triangle of smallest distance (an atomic minimum of the
 64-bit key ``bits(d^2) << 32 | triangle``, so ties go to the lower index and
-the result does not depend on thread order). The result is exact, as a
+the result does not depend on thread order). Points are processed in chunks
+of at most ``max_pairs`` (point, bucket) pairs. The result is exact, as a
 brute-force search over every triangle would give it (tested).
 """
 
@@ -72,7 +73,12 @@ def _box_dist2(p, lo, hi):
     return dr.squared_norm(near), dr.squared_norm(far)
 
 
-def closest_triangles(vertices: mi.Point3f, faces: mi.Vector3u, points: mi.Point3f, buckets: int = 16):
+#: (point, bucket) pairs tested in one pass; more points are done in chunks
+MAX_PAIRS = 1 << 24
+
+
+def closest_triangles(vertices: mi.Point3f, faces: mi.Vector3u, points: mi.Point3f, buckets: int = 16,
+                      max_pairs: int = MAX_PAIRS):
     """For each point, the closest triangle of the mesh and the barycentrics
     of the closest point on it (detached).
 
@@ -81,6 +87,8 @@ def closest_triangles(vertices: mi.Point3f, faces: mi.Vector3u, points: mi.Point
         faces: (F,) vertex indices per triangle, F >= 1.
         points: (P,) query points.
         buckets: G, the bucket grid's resolution per axis.
+        max_pairs: at most this many (point, bucket) pairs per pass (memory);
+            the points are split into chunks of ``max_pairs // G^3``.
 
     Returns:
         ``(triangle (P,) mi.UInt32, v (P,) mi.Float, w (P,) mi.Float)``.
@@ -122,6 +130,25 @@ def closest_triangles(vertices: mi.Point3f, faces: mi.Vector3u, points: mi.Point
             dr.scatter_reduce(dr.ReduceOp.Max, b_hi[k], t_hi[k], bucket)
         dr.eval(count, start, order, *b_lo, *b_hi)
 
+        chunk = max(1, int(max_pairs) // n_b)
+        if n_p > chunk:
+            tri, v, w = dr.zeros(mi.UInt32, n_p), dr.zeros(mi.Float, n_p), dr.zeros(mi.Float, n_p)
+            for s in range(0, n_p, chunk):
+                idx = dr.arange(mi.UInt32, s, min(s + chunk, n_p))
+                part = _search(vertices, faces, dr.gather(mi.Point3f, points, idx), count, start, order,
+                               b_lo, b_hi)
+                for out, val in zip((tri, v, w), part):
+                    dr.scatter(out, val, idx)
+            dr.eval(tri, v, w)
+            return tri, v, w
+        return _search(vertices, faces, points, count, start, order, b_lo, b_hi)
+
+
+def _search(vertices, faces, points, count, start, order, b_lo, b_hi):
+    """The closest triangles of ``points`` given the binned triangles."""
+    n_p, n_b = dr.width(points), dr.width(count)
+    big = 3.0e38
+    with dr.suspend_grad():
         # (point, bucket) pairs: upper bound per point, then the buckets under it
         pair = dr.arange(mi.UInt32, n_p * n_b)
         pp, pb = pair // n_b, pair % n_b

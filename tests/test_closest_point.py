@@ -63,6 +63,10 @@ def test_matches_brute_force(name):
         t = tri.numpy()
         # the triangle found is a closest one (ties broken by index)
         assert np.allclose(d2[np.arange(len(P)), t], d2.min(1), atol=1e-7)
+    # points in chunks (here of 7 points for 5^3 buckets): the same answer
+    tri_c, v_c, w_c = closest_triangles(*_dr(V, F, P), buckets=5, max_pairs=7 * 125)
+    tri, v, w = closest_triangles(*_dr(V, F, P), buckets=5)
+    assert tri_c.numpy().tolist() == tri.numpy().tolist() and np.allclose(v_c.numpy(), v.numpy())
 
 
 def test_gradient_matches_finite_differences():
