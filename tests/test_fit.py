@@ -246,6 +246,20 @@ def test_cli_fit_reports_errors(tmp_path, capsys):
     assert "no such file" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["fit", SPOT, "--res", "0", "--out", str(tmp_path / "o")])
+    with pytest.raises(SystemExit):
+        main(["fit", SPOT, "--sdf-loss", "points", "--out", str(tmp_path / "o")])
+
+
+def test_cli_fit_sdf_loss_options(tmp_path):
+    from mi_flexicubes.cli import main
+
+    out = tmp_path / "cli"
+    assert main(["fit", SPOT, "--res", "12", "--iters", "3", "--views", "2", "--image-size", "24", "--batch", "1",
+                 "--w-sdf", "100", "--sdf-loss", "mesh", "--sdf-samples", "64", "--out", str(out)]) == 0
+    cfg = json.loads((out / "run.json").read_text())["run"]["config"]
+    assert (cfg["w_sdf"], cfg["sdf_loss"], cfg["sdf_samples"]) == (100.0, "mesh", 64)
+    hist = np.asarray(json.loads((out / "metrics.json").read_text())["final_losses"])
+    assert hist[6] > 0
 
 
 def test_vanishing_surface_is_a_clear_error(tmp_path):
