@@ -31,6 +31,7 @@ match the references:
   box, half surface samples moved by N(0, 0.05^2)); its gradient reaches the
   parameters through the mesh vertices.
 
+Adam with constant learning rates, or scaled by ``10^(-lr_decay it)``.
 Each iteration renders a random subset of the views. Every view's backward
 pass accumulates into the (detached) vertex buffer; one surrogate backward
 ``sum(g . v)`` then carries that gradient through the extraction together
@@ -80,6 +81,9 @@ class FitConfig:
     lr_sdf: float = 0.01
     lr_deform: float = 0.01
     lr_weights: float = 0.01
+    #: learning rates scaled by 10^(-lr_decay * iteration) (0: constant; the
+    #: paper's benchmark code: 2e-4, i.e. 0.63x at iteration 1000)
+    lr_decay: float = 0.0
     w_mask: float = 1.0
     w_depth: float = 10.0
     w_dev: float = 0.5
@@ -305,6 +309,8 @@ class Reconstruction:
             raise RunError(f"refine_fraction: expected a number in (0, 1], got {cfg.refine_fraction}")
         if cfg.w_sdf > 0 and os.path.isdir(reference):
             raise RunError("w_sdf: the SDF loss needs a reference mesh, not images")
+        if not (np.isfinite(cfg.lr_decay) and cfg.lr_decay >= 0):
+            raise RunError(f"lr_decay: expected a number >= 0, got {cfg.lr_decay!r}")
         if cfg.sdf_loss not in ("mesh", "grid"):
             raise RunError(f"sdf_loss: expected 'mesh' or 'grid', got {cfg.sdf_loss!r}")
         if not (isinstance(cfg.sdf_samples, int) and 2 <= cfg.sdf_samples <= 30000):
@@ -472,6 +478,8 @@ class Reconstruction:
     # ---- one iteration
     def step(self, it):
         cfg = self.cfg
+        if cfg.lr_decay:
+            self._set_learning_rates(10.0 ** (-cfg.lr_decay * it))
         self.params.update(self.opt)  # re-extracts the mesh (training split), one BVH rebuild
         result = self.shape.result
         vb = self.shape.adapter.leaf  # detached, grad-enabled vertex buffer the renders use
@@ -562,7 +570,14 @@ class Reconstruction:
         self.opt = mi.ad.Adam(lr=cfg.lr_weights)
         for k in self.keys:
             self.opt[k] = self.params[k]
-        self.opt.set_learning_rate({"object.sdf": cfg.lr_sdf, "object.deform": cfg.lr_deform})
+        self._set_learning_rates(1.0)
+
+    def _set_learning_rates(self, factor: float):
+        """Each parameter's learning rate (``lr_sdf``, ``lr_deform``,
+        ``lr_weights``) times ``factor``."""
+        cfg = self.cfg
+        base = {"object.sdf": cfg.lr_sdf, "object.deform": cfg.lr_deform}
+        self.opt.set_learning_rate({k: base.get(k, cfg.lr_weights) * factor for k in self.keys})
 
     def _octree_trilinear(self, octree, s, pick):
         """The octree's constrained SDF ``s`` interpolated at the SDF-loss points ``pick``."""

@@ -250,14 +250,30 @@ def test_cli_fit_reports_errors(tmp_path, capsys):
         main(["fit", SPOT, "--sdf-loss", "points", "--out", str(tmp_path / "o")])
 
 
+def test_learning_rate_decay(tmp_path):
+    """``lr_decay`` D scales every learning rate by 10^(-D it) at step it."""
+    cfg = small(iters=6, lr_decay=0.1, lr_sdf=0.02, lr_deform=0.005, lr_weights=0.01, snapshot_every=0)
+    rec = Reconstruction(SPOT, str(tmp_path / "d"), cfg)
+    for it in range(4):
+        rec.step(it)
+    f = 10 ** (-0.1 * 3)
+    lr = {k: float(rec.opt.state[k][2]) for k in rec.keys}
+    assert lr["object.sdf"] == pytest.approx(0.02 * f) and lr["object.deform"] == pytest.approx(0.005 * f)
+    assert lr["object.alpha"] == pytest.approx(0.01 * f) and lr["object.gamma"] == pytest.approx(0.01 * f)
+    plain = Reconstruction(SPOT, str(tmp_path / "p"), small(iters=6, lr_sdf=0.02, snapshot_every=0))
+    plain.step(0)
+    assert float(plain.opt.state["object.sdf"][2]) == pytest.approx(0.02)
+
+
 def test_cli_fit_sdf_loss_options(tmp_path):
     from mi_flexicubes.cli import main
 
     out = tmp_path / "cli"
     assert main(["fit", SPOT, "--res", "12", "--iters", "3", "--views", "2", "--image-size", "24", "--batch", "1",
-                 "--w-sdf", "100", "--sdf-loss", "mesh", "--sdf-samples", "64", "--out", str(out)]) == 0
+                 "--w-sdf", "100", "--sdf-loss", "mesh", "--sdf-samples", "64", "--lr-decay", "2e-4",
+                 "--out", str(out)]) == 0
     cfg = json.loads((out / "run.json").read_text())["run"]["config"]
-    assert (cfg["w_sdf"], cfg["sdf_loss"], cfg["sdf_samples"]) == (100.0, "mesh", 64)
+    assert (cfg["w_sdf"], cfg["sdf_loss"], cfg["sdf_samples"], cfg["lr_decay"]) == (100.0, "mesh", 64, 2e-4)
     hist = np.asarray(json.loads((out / "metrics.json").read_text())["final_losses"])
     assert hist[6] > 0
 
@@ -322,6 +338,8 @@ def test_refine_options_are_checked(tmp_path):
     with pytest.raises(RunError, match="tets"):
         Reconstruction(SPOT, str(tmp_path / "c"), small(refine_at=(5,), tets=True))
     assert not (tmp_path / "c").exists()
+    with pytest.raises(RunError, match="lr_decay"):
+        Reconstruction(SPOT, str(tmp_path / "f"), small(lr_decay=-1.0))
     with pytest.raises(RunError, match="sdf_loss"):
         Reconstruction(SPOT, str(tmp_path / "d"), small(w_sdf=1.0, sdf_loss="points"))
     with pytest.raises(RunError, match="sdf_samples"):
