@@ -76,3 +76,21 @@ def assert_gradient_matches_central_differences(loss, arrays, name, grad, eps=1e
         hi[name][i] += eps
         fd = (loss(hi) - loss(lo)) / (2 * eps)
         assert abs(grad[i] - fd) <= 0.02 * abs(fd) + 2e-3, (name, i, grad[i], fd)
+
+
+def brute_force_sq_distances(V, F, P):
+    """(P, T) squared distances of every point of ``P`` (P, 3) to every
+    triangle ``F`` (T, 3) of ``V`` (V, 3): the reference for the closest-point
+    search (one closest-point evaluation per pair, no pruning)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from mi_flexicubes.closest_point import closest_barycentrics
+
+    V, F, P = np.asarray(V), np.asarray(F), np.asarray(P)
+    n_p, n_t = len(P), len(F)
+    pi, ti = np.repeat(np.arange(n_p), n_t), np.tile(np.arange(n_t), n_p)
+    q = mi.Point3f(*P[pi].T.astype(np.float32))
+    a, b, c = [mi.Point3f(*V[F[ti, k]].T.astype(np.float32)) for k in range(3)]
+    v, w = closest_barycentrics(q, a, b, c)
+    return dr.squared_norm(q - (a + (b - a) * v + (c - a) * w)).numpy().reshape(n_p, n_t)

@@ -10,20 +10,12 @@ import trimesh
 from mi_flexicubes.closest_point import closest_barycentrics, closest_triangles, point_mesh_distance
 from mi_flexicubes.mesh_sdf import _scene, inside_scene
 
+from helpers import brute_force_sq_distances
+
 
 def _dr(V, F, P):
     return (mi.Point3f(*np.asarray(V, np.float32).T), mi.Vector3u(*np.asarray(F, np.uint32).T),
             mi.Point3f(*np.asarray(P, np.float32).T))
-
-
-def _brute(V, F, P):
-    """(P, T) squared distances, every point against every triangle."""
-    n_p, n_t = len(P), len(F)
-    pi, ti = np.repeat(np.arange(n_p), n_t), np.tile(np.arange(n_t), n_p)
-    q = mi.Point3f(*P[pi].T.astype(np.float32))
-    a, b, c = [mi.Point3f(*V[F[ti, k]].T.astype(np.float32)) for k in range(3)]
-    v, w = closest_barycentrics(q, a, b, c)
-    return dr.squared_norm(q - (a + (b - a) * v + (c - a) * w)).numpy().reshape(n_p, n_t)
 
 
 def test_triangle_regions():
@@ -55,7 +47,7 @@ def test_matches_brute_force(name):
         tm = trimesh.Trimesh(rng.uniform(-1, 1, (200, 3)), rng.integers(0, 200, (150, 3)), process=False)
     V, F = np.asarray(tm.vertices), np.asarray(tm.faces)
     P = rng.uniform(-1.5, 1.5, (400, 3))
-    d2 = _brute(V, F, P)
+    d2 = brute_force_sq_distances(V, F, P)
     for buckets in (1, 5, 16):
         tri, v, w = closest_triangles(*_dr(V, F, P), buckets=buckets)
         d = point_mesh_distance(*_dr(V, F, P), buckets=buckets).numpy()

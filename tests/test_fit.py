@@ -208,10 +208,7 @@ def test_mesh_sdf_loss_is_the_signed_distance_to_the_extracted_mesh(tmp_path):
     """The 'mesh' SDF loss compares the reference SDF with the signed distance
     to the training mesh being optimised (exact distance, parity sign), and
     its gradient alone (no image loss) moves the surface towards the reference."""
-    import drjit as dr
-    import mitsuba as mi
-
-    from mi_flexicubes.closest_point import closest_barycentrics
+    from helpers import brute_force_sq_distances
     from mi_flexicubes.mesh_sdf import inside
 
     cfg = small(iters=25, w_sdf=2000.0, w_mask=0.0, depth=False, w_dev=0.0, w_sign_start=0.0, w_sign_end=0.0,
@@ -226,11 +223,7 @@ def test_mesh_sdf_loss_is_the_signed_distance_to_the_extracted_mesh(tmp_path):
     half = len(rec.sdf_pts) // 2
     pick = np.concatenate([rng.choice(half, 200, replace=False), half + rng.choice(half, 200, replace=False)])
     P = rec.sdf_pts[pick].astype(np.float64)
-    pi, ti = np.repeat(np.arange(len(P)), len(F)), np.tile(np.arange(len(F)), len(P))
-    q = mi.Point3f(*P[pi].T.astype(np.float32))
-    a, b, c = [mi.Point3f(*V[F[ti, k]].T) for k in range(3)]
-    v, w = closest_barycentrics(q, a, b, c)
-    d = np.sqrt(dr.squared_norm(q - (a + (b - a) * v + (c - a) * w)).numpy().reshape(len(P), len(F)).min(1))
+    d = np.sqrt(brute_force_sq_distances(V, F, P).min(1))
     pred = np.where(inside(V, F, P), -d, d)
     want = np.mean((pred - rec.sdf_vals[pick]) ** 2)
     assert abs(float(ls[0]) - want) < 1e-3 * want
