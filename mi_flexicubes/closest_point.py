@@ -75,6 +75,7 @@ def _box_dist2(p, lo, hi):
 
 #: (point, bucket) pairs tested in one pass; more points are done in chunks
 MAX_PAIRS = 1 << 24
+_BIG = 3.0e38  # above any squared distance of finite float32 positions
 
 
 def closest_triangles(vertices: mi.Point3f, faces: mi.Vector3u, points: mi.Point3f, buckets: int = 16,
@@ -122,9 +123,8 @@ def closest_triangles(vertices: mi.Point3f, faces: mi.Vector3u, points: mi.Point
         start = dr.prefix_sum(count)
         order = dr.zeros(mi.UInt32, n_f)
         dr.scatter(order, fi, dr.gather(mi.UInt32, start, bucket) + rank)
-        big = 3.0e38
-        b_lo = [dr.full(mi.Float, big, n_b) for _ in range(3)]
-        b_hi = [dr.full(mi.Float, -big, n_b) for _ in range(3)]
+        b_lo = [dr.full(mi.Float, _BIG, n_b) for _ in range(3)]
+        b_hi = [dr.full(mi.Float, -_BIG, n_b) for _ in range(3)]
         for k in range(3):
             dr.scatter_reduce(dr.ReduceOp.Min, b_lo[k], t_lo[k], bucket)
             dr.scatter_reduce(dr.ReduceOp.Max, b_hi[k], t_hi[k], bucket)
@@ -145,46 +145,45 @@ def closest_triangles(vertices: mi.Point3f, faces: mi.Vector3u, points: mi.Point
 
 
 def _search(vertices, faces, points, count, start, order, b_lo, b_hi):
-    """The closest triangles of ``points`` given the binned triangles."""
+    """The closest triangles of ``points`` given the binned triangles (called
+    with gradients suspended)."""
     n_p, n_b = dr.width(points), dr.width(count)
-    big = 3.0e38
-    with dr.suspend_grad():
-        # (point, bucket) pairs: upper bound per point, then the buckets under it
-        pair = dr.arange(mi.UInt32, n_p * n_b)
-        pp, pb = pair // n_b, pair % n_b
-        p = dr.gather(mi.Point3f, points, pp)
-        blo = mi.Point3f(*[dr.gather(mi.Float, b_lo[k], pb) for k in range(3)])
-        bhi = mi.Point3f(*[dr.gather(mi.Float, b_hi[k], pb) for k in range(3)])
-        filled = dr.gather(mi.UInt32, count, pb) > 0
-        near2, far2 = _box_dist2(p, blo, bhi)
-        upper = dr.full(mi.Float, big, n_p)
-        dr.scatter_reduce(dr.ReduceOp.Min, upper, far2, pp, filled)
-        keep = filled & (near2 <= dr.gather(mi.Float, upper, pp))
-        sel = dr.compress(keep)
-        cp, cb = dr.gather(mi.UInt32, pp, sel), dr.gather(mi.UInt32, pb, sel)
+    # (point, bucket) pairs: upper bound per point, then the buckets under it
+    pair = dr.arange(mi.UInt32, n_p * n_b)
+    pp, pb = pair // n_b, pair % n_b
+    p = dr.gather(mi.Point3f, points, pp)
+    blo = mi.Point3f(*[dr.gather(mi.Float, b_lo[k], pb) for k in range(3)])
+    bhi = mi.Point3f(*[dr.gather(mi.Float, b_hi[k], pb) for k in range(3)])
+    filled = dr.gather(mi.UInt32, count, pb) > 0
+    near2, far2 = _box_dist2(p, blo, bhi)
+    upper = dr.full(mi.Float, _BIG, n_p)
+    dr.scatter_reduce(dr.ReduceOp.Min, upper, far2, pp, filled)
+    keep = filled & (near2 <= dr.gather(mi.Float, upper, pp))
+    sel = dr.compress(keep)
+    cp, cb = dr.gather(mi.UInt32, pp, sel), dr.gather(mi.UInt32, pb, sel)
 
-        # expanded to (point, triangle) pairs
-        n_in = dr.gather(mi.UInt32, count, cb)
-        first = dr.prefix_sum(n_in)
-        total = int(dr.sum(n_in)[0])
-        mark = dr.zeros(mi.UInt32, total)
-        dr.scatter(mark, mi.UInt32(1), first, n_in > 0)
-        owner = dr.cumsum(mark) - 1
-        ep = dr.gather(mi.UInt32, cp, owner)
-        eb = dr.gather(mi.UInt32, cb, owner)
-        slot = dr.gather(mi.UInt32, start, eb) + dr.arange(mi.UInt32, total) - dr.gather(mi.UInt32, first, owner)
-        et = dr.gather(mi.UInt32, order, slot)
-        q = dr.gather(mi.Point3f, points, ep)
-        ea, eb_, ec = _corners(vertices, faces, et)
-        v, w = closest_barycentrics(q, ea, eb_, ec)
-        d2 = dr.squared_norm(q - (ea + (eb_ - ea) * v + (ec - ea) * w))
-        key = (mi.UInt64(dr.reinterpret_array(mi.UInt32, d2)) << 32) | mi.UInt64(et)
-        best = dr.full(mi.UInt64, 0xFFFFFFFFFFFFFFFF, n_p)
-        dr.scatter_reduce(dr.ReduceOp.Min, best, key, ep)
-        tri = mi.UInt32(best & 0xFFFFFFFF)
-        a, b, c = _corners(vertices, faces, tri)
-        v, w = closest_barycentrics(points, a, b, c)
-        dr.eval(tri, v, w)
+    # expanded to (point, triangle) pairs
+    n_in = dr.gather(mi.UInt32, count, cb)
+    first = dr.prefix_sum(n_in)
+    total = int(dr.sum(n_in)[0])
+    mark = dr.zeros(mi.UInt32, total)
+    dr.scatter(mark, mi.UInt32(1), first, n_in > 0)
+    owner = dr.cumsum(mark) - 1
+    ep = dr.gather(mi.UInt32, cp, owner)
+    eb = dr.gather(mi.UInt32, cb, owner)
+    slot = dr.gather(mi.UInt32, start, eb) + dr.arange(mi.UInt32, total) - dr.gather(mi.UInt32, first, owner)
+    et = dr.gather(mi.UInt32, order, slot)
+    q = dr.gather(mi.Point3f, points, ep)
+    ta, tb, tc = _corners(vertices, faces, et)
+    v, w = closest_barycentrics(q, ta, tb, tc)
+    d2 = dr.squared_norm(q - (ta + (tb - ta) * v + (tc - ta) * w))
+    key = (mi.UInt64(dr.reinterpret_array(mi.UInt32, d2)) << 32) | mi.UInt64(et)
+    best = dr.full(mi.UInt64, 0xFFFFFFFFFFFFFFFF, n_p)
+    dr.scatter_reduce(dr.ReduceOp.Min, best, key, ep)
+    tri = mi.UInt32(best & 0xFFFFFFFF)
+    a, b, c = _corners(vertices, faces, tri)
+    v, w = closest_barycentrics(points, a, b, c)
+    dr.eval(tri, v, w)
     return tri, v, w
 
 

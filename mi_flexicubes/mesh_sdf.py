@@ -44,29 +44,26 @@ def inside_scene(scene: mi.Scene, points: mi.Point3f, max_hits: int = 64) -> mi.
     """(n,) whether each point is inside the closed surface of ``scene``'s
     shapes: an odd number of crossings along a ray, in the majority of the
     three axis directions (detached; one ray cast per crossing found)."""
+    points = dr.detach(points)
     with dr.suspend_grad():
-        return _inside_scene(scene, dr.detach(points), max_hits)
-
-
-def _inside_scene(scene, points, max_hits):
-    votes = mi.UInt32(0)
-    for axis in range(3):
-        d = [0.0, 0.0, 0.0]
-        d[axis] = 1.0
-        direction = mi.Vector3f(*d)
-        o = mi.Point3f(points)
-        count = mi.UInt32(0)
-        active = dr.full(mi.Bool, True, dr.width(points))
-        for _ in range(max_hits):
-            si = scene.ray_intersect(mi.Ray3f(o, direction), active)
-            hit = active & si.is_valid()
-            count += dr.select(hit, 1, 0)
-            o = dr.select(hit, si.p + direction * 1e-5, o)
-            active = hit
-            if not dr.any(active):
-                break
-        votes += count & 1
-    return votes >= 2
+        votes = mi.UInt32(0)
+        for axis in range(3):
+            d = [0.0, 0.0, 0.0]
+            d[axis] = 1.0
+            direction = mi.Vector3f(*d)
+            o = mi.Point3f(points)
+            count = mi.UInt32(0)
+            active = dr.full(mi.Bool, True, dr.width(points))
+            for _ in range(max_hits):
+                si = scene.ray_intersect(mi.Ray3f(o, direction), active)
+                hit = active & si.is_valid()
+                count += dr.select(hit, 1, 0)
+                o = dr.select(hit, si.p + direction * 1e-5, o)
+                active = hit
+                if not dr.any(active):
+                    break
+            votes += count & 1
+        return votes >= 2
 
 
 def unsigned_distance(vertices, faces, points, n_samples: int = 400_000, seed: int = 0) -> np.ndarray:
