@@ -209,7 +209,7 @@ def main(argv=None):
     fp.add_argument("--sdf-samples", dest="sdf_samples", type=int, default=None,
                     help="SDF-loss points per iteration with --sdf-loss mesh (default 1000)")
     fp.add_argument("--lr-decay", dest="lr_decay", type=float, default=None,
-                    help="learning rates times 10^(-D * iteration) (default 0: constant; the paper's code: 2e-4)")
+                    help="learning rates times 10^(-D * iteration) (default 2e-4, the paper's code; 0: constant)")
     fp.add_argument("--no-depth", dest="depth", action="store_false", default=None)
     fp.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=None)
     fp.add_argument("--refine-at", dest="refine_at", type=int, nargs="+", default=None,

@@ -31,7 +31,8 @@ match the references:
   box, half surface samples moved by N(0, 0.05^2)); its gradient reaches the
   parameters through the mesh vertices.
 
-Adam with constant learning rates, or scaled by ``10^(-lr_decay it)``.
+Adam with learning rates scaled by ``10^(-lr_decay it)`` (the paper's code:
+``lr_decay`` = 2e-4; 0 keeps them constant).
 Each iteration renders a random subset of the views. Every view's backward
 pass accumulates into the (detached) vertex buffer; one surrogate backward
 ``sum(g . v)`` then carries that gradient through the extraction together
@@ -81,9 +82,9 @@ class FitConfig:
     lr_sdf: float = 0.01
     lr_deform: float = 0.01
     lr_weights: float = 0.01
-    #: learning rates scaled by 10^(-lr_decay * iteration) (0: constant; the
-    #: paper's benchmark code: 2e-4, i.e. 0.63x at iteration 1000)
-    lr_decay: float = 0.0
+    #: learning rates scaled by 10^(-lr_decay * iteration), the schedule of the
+    #: paper's benchmark code (2e-4: 0.63x at iteration 1000; 0: constant)
+    lr_decay: float = 2e-4
     w_mask: float = 1.0
     w_depth: float = 10.0
     w_dev: float = 0.5

@@ -263,10 +263,10 @@ def test_cli_fit_sdf_loss_options(tmp_path):
 
     out = tmp_path / "cli"
     assert main(["fit", SPOT, "--res", "12", "--iters", "3", "--views", "2", "--image-size", "24", "--batch", "1",
-                 "--w-sdf", "100", "--sdf-loss", "mesh", "--sdf-samples", "64", "--lr-decay", "2e-4",
+                 "--w-sdf", "100", "--sdf-loss", "mesh", "--sdf-samples", "64", "--lr-decay", "5e-4",
                  "--out", str(out)]) == 0
     cfg = json.loads((out / "run.json").read_text())["run"]["config"]
-    assert (cfg["w_sdf"], cfg["sdf_loss"], cfg["sdf_samples"], cfg["lr_decay"]) == (100.0, "mesh", 64, 2e-4)
+    assert (cfg["w_sdf"], cfg["sdf_loss"], cfg["sdf_samples"], cfg["lr_decay"]) == (100.0, "mesh", 64, 5e-4)
     hist = np.asarray(json.loads((out / "metrics.json").read_text())["final_losses"])
     assert hist[6] > 0
 
