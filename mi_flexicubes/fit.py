@@ -118,6 +118,19 @@ class RunError(ValueError):
     """A reconstruction that cannot start (bad reference, output folder in use...)."""
 
 
+def _run_difference(old, new) -> str:
+    """What differs between two run identities (run.json's ``run``), named."""
+    if not isinstance(old, dict):
+        return "its run.json is not one of mi-flexicubes"
+    if old.get("reference_id") != new["reference_id"] or old.get("reference") != new["reference"]:
+        return f"reference {old.get('reference')!r}, not {new['reference']!r}"
+    a, b = old.get("config") or {}, new["config"]
+    missing = "(not recorded)"  # an option the older version did not have
+    diff = [f"{k} {a.get(k, missing)!r} there, {b.get(k, missing)!r} here"
+            for k in sorted(set(a) | set(b)) if a.get(k, missing) != b.get(k, missing)]
+    return "options differ: " + "; ".join(diff) if diff else "different options"
+
+
 # -- references ---------------------------------------------------------------
 
 def _sha(path):
@@ -392,8 +405,9 @@ class Reconstruction:
         if os.path.isfile(run):
             with open(run) as fh:
                 old = json.load(fh)
-            if old.get("run") != self._run_id():
-                raise RunError(f"out: {self.out} holds another run (different reference or options); "
+            new = self._run_id()
+            if old.get("run") != new:
+                raise RunError(f"out: {self.out} holds another run ({_run_difference(old.get('run'), new)}); "
                                "choose another folder (nothing was changed)")
             if not resume:
                 raise RunError(f"out: {self.out} already holds this run; pass --resume to continue it "

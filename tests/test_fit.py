@@ -164,7 +164,7 @@ def test_output_folder_guard(tmp_path):
     before = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
     with pytest.raises(RunError, match="already holds this run"):
         Reconstruction(SPOT, str(out), small(iters=2, snapshot_every=0))
-    with pytest.raises(RunError, match="another run"):
+    with pytest.raises(RunError, match="another run .*options differ: seed 0 there, 5 here"):
         Reconstruction(SPOT, str(out), small(iters=2, snapshot_every=0, seed=5))
     other = tmp_path / "other"
     other.mkdir()
@@ -173,6 +173,18 @@ def test_output_folder_guard(tmp_path):
         Reconstruction(SPOT, str(other), small())
     after = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
     assert before == after and (other / "notes.txt").read_text() == "mine"
+    # a run written before an option existed: the option is named as not recorded
+    run = json.loads((out / "run.json").read_text())
+    del run["run"]["config"]["lr_decay"]
+    (out / "run.json").write_text(json.dumps(run))
+    with pytest.raises(RunError, match=r"lr_decay '\(not recorded\)' there, 0.0002 here"):
+        Reconstruction(SPOT, str(out), small(iters=2, snapshot_every=0), resume=True)
+    import trimesh
+
+    box = tmp_path / "box.obj"
+    trimesh.creation.box().export(str(box))
+    with pytest.raises(RunError, match="another run .*reference .*box.obj"):
+        Reconstruction(str(box), str(out), small(iters=2, snapshot_every=0), resume=True)
 
 
 def test_open_mesh_works_for_images_but_not_the_sdf_loss(tmp_path):
