@@ -228,6 +228,8 @@ def main():
                     help="meshes to run both with and without the SDF loss (default: all)")
     ap.add_argument("--sdf", choices=("off", "on"), default="off",
                     help="the SDF loss of the meshes not named by --sdf-loss (default off)")
+    ap.add_argument("--w-sdf", dest="w_sdf", type=float, default=2000.0,
+                    help="weight of the SDF loss in the runs that have it (default 2000, the paper's)")
     ap.add_argument("--views", type=int, default=8, help="views in the rig (default 8)")
     ap.add_argument("--batch", type=int, default=4, help="views rendered per iteration (default 4)")
     ap.add_argument("--runs", default=None,
@@ -238,6 +240,8 @@ def main():
     ap.add_argument("--calibration", action="store_true",
                     help="only measure each reference against itself (the metrics' sampling floor)")
     a = ap.parse_args()
+    if not a.w_sdf > 0:
+        ap.error(f"--w-sdf: expected a weight > 0, got {a.w_sdf}")
     if a.rescore and not a.runs:
         ap.error("--rescore needs --runs DIR (the folder of the finished runs)")
     import mi_flexicubes as mf
@@ -294,13 +298,13 @@ def main():
     for name in meshes:
         path = mesh_path(name)
         both = a.sdf_loss is None or name in a.sdf_loss
-        for w_sdf in ([0.0, 2000.0] if both else [2000.0] if a.sdf == "on" else [0.0]):
+        for w_sdf in ([0.0, a.w_sdf] if both else [a.w_sdf] if a.sdf == "on" else [0.0]):
             run_dir = os.path.join(a.runs, run_name(name, w_sdf, a.views)) if a.runs else None
             r = rescore(path, run_dir) if a.rescore else quality(path, a.iters, w_sdf, a.views, a.batch, run_dir)
             m = r["metrics"]
             results[(name, w_sdf)] = m
             print(name, w_sdf, json.dumps(m), flush=True)
-            rows.append(f"| {name} | {'2000' if w_sdf else 'off'} | {_fmt(m['cd'], '3g')} | {_fmt(m['f1'], '3f')} | "
+            rows.append(f"| {name} | {f'{w_sdf:g}' if w_sdf else 'off'} | {_fmt(m['cd'], '3g')} | {_fmt(m['f1'], '3f')} | "
                         f"{_fmt(m['ecd'], '3g')} | {_fmt(m['ecd_l1'], '3g')} | {_fmt(m['ef1'], '2f')} | "
                         f"{m['in_gt_5deg_pct']:.1f} | {m['sa_lt_10deg_pct']:.2f} | "
                         f"{m['non_manifold_edges']} / {m['non_manifold_vertices']} | "
