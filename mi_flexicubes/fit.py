@@ -120,10 +120,13 @@ class RunError(ValueError):
 
 def _run_difference(old, new) -> str:
     """What differs between two run identities (run.json's ``run``), named."""
-    if not isinstance(old, dict):
+    if not isinstance(old, dict) or not isinstance(old.get("config", {}), dict):
         return "its run.json is not one of mi-flexicubes"
-    if old.get("reference_id") != new["reference_id"] or old.get("reference") != new["reference"]:
+    if old.get("reference") != new["reference"]:
         return f"reference {old.get('reference')!r}, not {new['reference']!r}"
+    if old.get("reference_id") != new["reference_id"]:
+        return (f"reference {new['reference']!r} changed since: content hash {old.get('reference_id')!r} "
+                f"there, {new['reference_id']!r} now")
     a, b = old.get("config") or {}, new["config"]
     missing = "(not recorded)"  # an option the older version did not have
     diff = [f"{k} {a.get(k, missing)!r} there, {b.get(k, missing)!r} here"
@@ -403,8 +406,12 @@ class Reconstruction:
         if os.path.exists(self.out) and not os.path.isdir(self.out):
             raise RunError(f"out: {self.out} exists and is not a folder")
         if os.path.isfile(run):
-            with open(run) as fh:
-                old = json.load(fh)
+            try:
+                with open(run) as fh:
+                    old = json.load(fh)
+            except (OSError, ValueError) as e:
+                raise RunError(f"out: {run} cannot be read ({e}); choose another folder "
+                               "(nothing was changed)") from None
             new = self._run_id()
             if old.get("run") != new:
                 raise RunError(f"out: {self.out} holds another run ({_run_difference(old.get('run'), new)}); "

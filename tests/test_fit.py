@@ -185,6 +185,14 @@ def test_output_folder_guard(tmp_path):
     trimesh.creation.box().export(str(box))
     with pytest.raises(RunError, match="another run .*reference .*box.obj"):
         Reconstruction(str(box), str(out), small(iters=2, snapshot_every=0), resume=True)
+    run["run"]["config"]["lr_decay"] = 2e-4
+    run["run"]["reference_id"] = "0" * 16
+    (out / "run.json").write_text(json.dumps(run))
+    with pytest.raises(RunError, match="spot.obj' changed since: content hash '0+' there"):
+        Reconstruction(SPOT, str(out), small(iters=2, snapshot_every=0), resume=True)
+    (out / "run.json").write_text('{"run": ')
+    with pytest.raises(RunError, match="run.json cannot be read"):
+        Reconstruction(SPOT, str(out), small(iters=2, snapshot_every=0), resume=True)
 
 
 def test_open_mesh_works_for_images_but_not_the_sdf_loss(tmp_path):
