@@ -21,18 +21,15 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
 def measure(v, T, surf_v, surf_f, cell):
-    from helpers import signed_volume
+    """The table's columns from :func:`helpers.tet_mesh_stats` (volumes and
+    boundary triangles relative to the surface's)."""
+    from helpers import tet_mesh_stats
 
-    a, b, c, d = (v[T[:, i]].astype(np.float64) for i in range(4))
-    vol = np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6
-    faces = np.concatenate([T[:, [0, 2, 1]], T[:, [0, 1, 3]], T[:, [0, 3, 2]], T[:, [1, 2, 3]]])
-    _, inv, cnt = np.unique(np.sort(faces, 1), axis=0, return_inverse=True, return_counts=True)
-    n_bnd = int(np.sum(cnt == 1))
-    edges = np.concatenate([T[:, [i, j]] for i in range(4) for j in range(i + 1, 4)])
-    elen = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1).max() / cell
-    sv = signed_volume(surf_v, surf_f)
-    return dict(tets=len(T), neg=float(np.mean(vol < 0)), zero=int(np.sum(np.abs(vol) < 1e-12)),
-                vol=vol.sum() / sv, absvol=np.abs(vol).sum() / sv, bnd=n_bnd / len(surf_f), edge=elen)
+    st = tet_mesh_stats(v, T, surf_v, surf_f, cell)
+    vol, sv = st["vol"], st["surface_volume"]
+    return dict(tets=st["n"], neg=float(np.mean(vol < 0)), zero=int(np.sum(np.abs(vol) < 1e-12)),
+                vol=st["volume"] / sv, absvol=np.abs(vol).sum() / sv, bnd=st["boundary_faces"] / len(surf_f),
+                edge=st["max_edge_cells"])
 
 
 def main():

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import mi_flexicubes as mf
-from helpers import canonical_faces, signed_volume
+from helpers import tet_mesh_stats
 from mi_flexicubes.tetmesh import read_msh
 from mi_flexicubes.untangle import _np_volumes, edge_removal_pass, edge_split_pass
 from test_manifold import _field
@@ -18,20 +18,8 @@ KAOLIN = sorted(glob.glob(os.path.join(os.path.dirname(__file__), "data", "kaoli
 
 
 def tet_stats(tm, cell):
-    v, T = tm.numpy()
-    sv, sf = tm.surface.numpy()
-    a, b, c, d = (v[T[:, i]].astype(np.float64) for i in range(4))
-    vol = np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6
-    faces = np.concatenate([T[:, [0, 2, 1]], T[:, [0, 1, 3]], T[:, [0, 3, 2]], T[:, [1, 2, 3]]])
-    _, inv, cnt = np.unique(np.sort(faces, 1), axis=0, return_inverse=True, return_counts=True)
-    bnd = faces[cnt[inv.reshape(-1)] == 1]
-    sb = {tuple(x) for x in canonical_faces(bnd)}
-    ss = {tuple(x) for x in canonical_faces(sf)}
-    edges = np.concatenate([T[:, [i, j]] for i in range(4) for j in range(i + 1, 4)])
-    elen = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
-    return dict(vol=vol, volume=vol.sum(), surface_volume=signed_volume(sv, sf), extra_boundary=len(sb - ss),
-                missing_surface=len(ss - sb), overfull_faces=int(np.sum(cnt > 2)),
-                max_edge_cells=float(elen.max() / cell), n=len(T))
+    """:func:`helpers.tet_mesh_stats` of a ``FlexiCubesTetMesh`` against its own surface."""
+    return tet_mesh_stats(*tm.numpy(), *tm.surface.numpy(), cell)
 
 
 @pytest.mark.parametrize("training", [False, True])
