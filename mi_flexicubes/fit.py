@@ -63,7 +63,7 @@ import numpy as np
 from . import render as R
 from .closest_point import point_mesh_distance
 from .extract import vertex_coords
-from .mesh_sdf import inside_scene
+from .mesh_sdf import inside_scene, is_closed, signed_distance
 from .shape import PARAMS
 
 
@@ -120,14 +120,14 @@ class RunError(ValueError):
 
 def _run_difference(old, new) -> str:
     """What differs between two run identities (run.json's ``run``), named."""
-    if not isinstance(old, dict) or not isinstance(old.get("config", {}), dict):
+    if not isinstance(old, dict) or not isinstance(old.get("config"), dict):
         return "its run.json is not one of mi-flexicubes"
     if old.get("reference") != new["reference"]:
         return f"reference {old.get('reference')!r}, not {new['reference']!r}"
     if old.get("reference_id") != new["reference_id"]:
         return (f"reference {new['reference']!r} changed since: content hash {old.get('reference_id')!r} "
                 f"there, {new['reference_id']!r} now")
-    a, b = old.get("config") or {}, new["config"]
+    a, b = old["config"], new["config"]
     missing = "(not recorded)"  # an option the older version did not have
     diff = [f"{k} {a.get(k, missing)!r} there, {b.get(k, missing)!r} here"
             for k in sorted(set(a) | set(b)) if a.get(k, missing) != b.get(k, missing)]
@@ -358,8 +358,6 @@ class Reconstruction:
             self.scale, self.center = 1.0, np.zeros(3)
         else:
             v, f, self.scale, self.center = load_reference_mesh(reference)
-            from .mesh_sdf import is_closed
-
             self.ref_mesh = (v, f)
             self.closed = is_closed(v, f)
             self.fov, self.size = float(rig["fov"]), cfg.image_size
@@ -412,9 +410,10 @@ class Reconstruction:
             except (OSError, ValueError) as e:
                 raise RunError(f"out: {run} cannot be read ({e}); choose another folder "
                                "(nothing was changed)") from None
+            old = old.get("run") if isinstance(old, dict) else None
             new = self._run_id()
-            if old.get("run") != new:
-                raise RunError(f"out: {self.out} holds another run ({_run_difference(old.get('run'), new)}); "
+            if old != new:
+                raise RunError(f"out: {self.out} holds another run ({_run_difference(old, new)}); "
                                "choose another folder (nothing was changed)")
             if not resume:
                 raise RunError(f"out: {self.out} already holds this run; pass --resume to continue it "
@@ -637,7 +636,6 @@ class Reconstruction:
         (as the paper's benchmark): 30k uniform in [-1, 1]^3, then 30k surface
         samples moved by N(0, 0.05^2) per axis; 'grid': 40k surface samples
         moved by N(0, 0.02^2), then 20k uniform."""
-        from .mesh_sdf import signed_distance
 
         v, f = self.ref_mesh
         rng = np.random.default_rng(self.cfg.seed)

@@ -193,6 +193,9 @@ def test_output_folder_guard(tmp_path):
     (out / "run.json").write_text('{"run": ')
     with pytest.raises(RunError, match="run.json cannot be read"):
         Reconstruction(SPOT, str(out), small(iters=2, snapshot_every=0), resume=True)
+    (out / "run.json").write_text("[]")
+    with pytest.raises(RunError, match="another run .*not one of mi-flexicubes"):
+        Reconstruction(SPOT, str(out), small(iters=2, snapshot_every=0), resume=True)
 
 
 def test_open_mesh_works_for_images_but_not_the_sdf_loss(tmp_path):
