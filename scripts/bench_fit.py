@@ -15,7 +15,8 @@ Writes its sections of docs/benchmarks.md.
     .venv/bin/python scripts/bench_fit.py [--iters 1000] [--meshes spot block ...] [--skip-quality]
     .venv/bin/python scripts/bench_fit.py --skip-timing --views 64 --batch 8 --sdf on --sdf-loss block featuretype
 
-``--runs DIR`` keeps each quality run in ``DIR/<mesh>-sdf<weight>-<views>v``;
+``--runs DIR`` keeps each quality run in ``DIR/<mesh>-sdf<weight>-<views>v``
+(``-<size>px`` appended for ``--image-size`` other than 128);
 ``--rescore --runs DIR`` (same mesh and SDF options) fits nothing and
 measures those runs' ``mesh.ply`` again with the current metrics;
 ``--calibration`` measures each reference against itself.
@@ -128,11 +129,11 @@ def timing(size, iters=6):
     return {k: statistics.median(v) for k, v in phases.items()}
 
 
-def run_name(name, w_sdf, views):
-    return f"{name}-sdf{int(w_sdf)}-{views}v"
+def run_name(name, w_sdf, views, size=128):
+    return f"{name}-sdf{int(w_sdf)}-{views}v" + ("" if size == 128 else f"-{size}px")
 
 
-def quality(mesh, iters, w_sdf, views=8, batch=4, run_dir=None):
+def quality(mesh, iters, w_sdf, views=8, batch=4, run_dir=None, size=128):
     from mi_flexicubes.fit import FitConfig, fit
 
     run_dir = run_dir or os.path.join(tempfile.mkdtemp(), "run")
@@ -140,7 +141,7 @@ def quality(mesh, iters, w_sdf, views=8, batch=4, run_dir=None):
     # a run already in --runs (same options, else fit refuses) is continued
     # from its checkpoint, or only finished again if it was complete
     rep = fit(mesh, run_dir, FitConfig(res=64, iters=iters, views=views, batch=batch,
-                                       image_size=128, w_sdf=w_sdf), progress=False,
+                                       image_size=size, w_sdf=w_sdf), progress=False,
               resume=os.path.isdir(run_dir))
     rep["seconds"] = time.perf_counter() - t
     return rep
@@ -232,6 +233,8 @@ def main():
                     help="weight of the SDF loss in the runs that have it (default 2000, the paper's)")
     ap.add_argument("--views", type=int, default=8, help="views in the rig (default 8)")
     ap.add_argument("--batch", type=int, default=4, help="views rendered per iteration (default 4)")
+    ap.add_argument("--image-size", dest="image_size", type=int, default=128,
+                    help="reference and render size of the quality runs (default 128)")
     ap.add_argument("--runs", default=None,
                     help="keep the quality runs in this folder (one sub-folder per mesh and setting; default: "
                          "temporary folders); runs already there are resumed (finished ones only re-measured)")
@@ -240,6 +243,8 @@ def main():
     ap.add_argument("--calibration", action="store_true",
                     help="only measure each reference against itself (the metrics' sampling floor)")
     a = ap.parse_args()
+    if a.image_size < 16:
+        ap.error(f"--image-size: expected at least 16 pixels, got {a.image_size}")
     if not a.w_sdf > 0:
         ap.error(f"--w-sdf: expected a weight > 0, got {a.w_sdf}")
     if a.rescore and not a.runs:
@@ -299,8 +304,9 @@ def main():
         path = mesh_path(name)
         both = a.sdf_loss is None or name in a.sdf_loss
         for w_sdf in ([0.0, a.w_sdf] if both else [a.w_sdf] if a.sdf == "on" else [0.0]):
-            run_dir = os.path.join(a.runs, run_name(name, w_sdf, a.views)) if a.runs else None
-            r = rescore(path, run_dir) if a.rescore else quality(path, a.iters, w_sdf, a.views, a.batch, run_dir)
+            run_dir = os.path.join(a.runs, run_name(name, w_sdf, a.views, a.image_size)) if a.runs else None
+            r = (rescore(path, run_dir) if a.rescore
+                 else quality(path, a.iters, w_sdf, a.views, a.batch, run_dir, a.image_size))
             m = r["metrics"]
             results[(name, w_sdf)] = m
             print(name, w_sdf, json.dumps(m), flush=True)
@@ -317,15 +323,18 @@ def main():
         ok = sorted({f"{n}" + ("" if w else " (no SDF loss)") for (n, w), m in results.items()
                      if m[k] is not None and (m[k] <= paper if low else m[k] >= paper)})
         summary.append(f"- {names[k]} (paper {paper:.3g}): {', '.join(ok) if ok else 'none'}")
-    section = "fit-quality" if a.views == 8 else f"fit-quality-{a.views}-views"
-    title = "## Reconstruction quality at 64^3" + ("" if a.views == 8 else f", {a.views} views")
+    section = "fit-quality" + ("" if a.views == 8 else f"-{a.views}-views") + (
+        "" if a.image_size == 128 else f"-{a.image_size}px")
+    title = "## Reconstruction quality at 64^3" + ("" if a.views == 8 else f", {a.views} views") + (
+        "" if a.image_size == 128 else f", {a.image_size}^2 images")
     when = ("metrics measured again by `--rescore` on the meshes of runs of this script" if a.rescore
             else "runs")
     write_section(section, "\n".join([
         title,
         "",
         f"Written by `scripts/bench_fit.py` ({time.strftime('%Y-%m-%d')}; {when}), {a.iters} iterations, "
-        f"{a.views} views of 128^2 ({a.batch} per iteration), mask + depth losses and the regularisers with their "
+        f"{a.views} views of {a.image_size}^2 ({a.batch} per iteration), mask + depth losses and the "
+        "regularisers with their "
         "defaults (`mi_flexicubes/fit.py`); shapes scaled to a longest side of 1.8 in [-1, 1]^3 for the fit. "
         + METRICS_TEXT + " `edge points`: the reconstruction's / the reference's.",
         "",
