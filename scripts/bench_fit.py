@@ -130,11 +130,16 @@ def timing(size, iters=6):
     return {k: statistics.median(v) for k, v in phases.items()}
 
 
-def run_name(name, w_sdf, views, size=128):
-    return f"{name}-sdf{int(w_sdf)}-{views}v" + ("" if size == 128 else f"-{size}px")
+#: the quality runs' image size unless --image-size says otherwise (the fit's
+#: default); run folders and the docs section name any other size
+QUALITY_SIZE = 128
 
 
-def quality(mesh, iters, w_sdf, views=8, batch=4, run_dir=None, size=128):
+def run_name(name, w_sdf, views, size=QUALITY_SIZE):
+    return f"{name}-sdf{int(w_sdf)}-{views}v" + ("" if size == QUALITY_SIZE else f"-{size}px")
+
+
+def quality(mesh, iters, w_sdf, views=8, batch=4, run_dir=None, size=QUALITY_SIZE):
     from mi_flexicubes.fit import FitConfig, fit
 
     run_dir = run_dir or os.path.join(tempfile.mkdtemp(), "run")
@@ -234,8 +239,8 @@ def main():
                     help="weight of the SDF loss in the runs that have it (default 2000, the paper's)")
     ap.add_argument("--views", type=int, default=8, help="views in the rig (default 8)")
     ap.add_argument("--batch", type=int, default=4, help="views rendered per iteration (default 4)")
-    ap.add_argument("--image-size", dest="image_size", type=int, default=128,
-                    help="reference and render size of the quality runs (default 128)")
+    ap.add_argument("--image-size", dest="image_size", type=int, default=QUALITY_SIZE,
+                    help=f"reference and render size of the quality runs (default {QUALITY_SIZE})")
     ap.add_argument("--runs", default=None,
                     help="keep the quality runs in this folder (one sub-folder per mesh and setting; default: "
                          "temporary folders); runs already there are resumed (finished ones only re-measured)")
@@ -325,9 +330,9 @@ def main():
                      if m[k] is not None and (m[k] <= paper if low else m[k] >= paper)})
         summary.append(f"- {names[k]} (paper {paper:.3g}): {', '.join(ok) if ok else 'none'}")
     section = "fit-quality" + ("" if a.views == 8 else f"-{a.views}-views") + (
-        "" if a.image_size == 128 else f"-{a.image_size}px")
+        "" if a.image_size == QUALITY_SIZE else f"-{a.image_size}px")
     title = "## Reconstruction quality at 64^3" + ("" if a.views == 8 else f", {a.views} views") + (
-        "" if a.image_size == 128 else f", {a.image_size}^2 images")
+        "" if a.image_size == QUALITY_SIZE else f", {a.image_size}^2 images")
     when = ("metrics measured again by `--rescore` on the meshes of runs of this script" if a.rescore
             else "runs")
     write_section(section, "\n".join([
