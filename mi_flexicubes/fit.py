@@ -12,7 +12,11 @@ match the references:
 
 * masks ``M`` from ``prb_projective`` (silhouette gradients), depth ``D``
   through a differentiable ray-triangle intersection (:mod:`.render`), on
-  pixels covered in both;
+  pixels covered in both; ``depth_loss='l2'`` is the mean squared
+  difference over those pixels, ``'norm'`` the paper's benchmark code:
+  :math:`\frac{1}{HW}\sum_{p} \sqrt{(D_p - \hat D_p)^2 + 10^{-8}}`, the per-pixel
+  norm of the difference of the surface points (on one camera ray, the
+  difference of the distances along it), averaged over all pixels;
 * ``L_dev``: the paper's regulariser (mean over dual vertices);
 * ``L_sign``: binary cross-entropy of each end of every grid edge whose ends
   differ in sign against the other end's sign (the FlexiCubes sign
@@ -87,6 +91,11 @@ class FitConfig:
     lr_decay: float = 2e-4
     w_mask: float = 1.0
     w_depth: float = 10.0
+    #: the depth term: 'l2', the mean squared depth difference over the pixels
+    #: covered in both; 'norm', the paper's benchmark code: the per-pixel norm
+    #: of the difference of the surface points, ``sqrt(dt^2 + 1e-8)`` (= |dt|
+    #: along one ray), averaged over all pixels
+    depth_loss: str = "l2"
     w_dev: float = 0.5
     w_sign_start: float = 0.2
     w_sign_end: float = 0.01
@@ -328,6 +337,8 @@ class Reconstruction:
             raise RunError("w_sdf: the SDF loss needs a reference mesh, not images")
         if not (np.isfinite(cfg.lr_decay) and cfg.lr_decay >= 0):
             raise RunError(f"lr_decay: expected a number >= 0, got {cfg.lr_decay!r}")
+        if cfg.depth_loss not in ("l2", "norm"):
+            raise RunError(f"depth_loss: expected 'l2' or 'norm', got {cfg.depth_loss!r}")
         if cfg.sdf_loss not in ("mesh", "grid"):
             raise RunError(f"sdf_loss: expected 'mesh' or 'grid', got {cfg.sdf_loss!r}")
         if not (isinstance(cfg.sdf_samples, int) and 2 <= cfg.sdf_samples <= 30000):
@@ -516,8 +527,13 @@ class Reconstruction:
                 d, hit = R.render_depth(self.scene, int(view), vb)
                 ref = self.ref_depth_t[view]
                 both = hit & (ref > 0)
-                n = dr.maximum(dr.sum(dr.select(both, 1.0, 0.0)), 1.0)
-                ld = dr.sum(dr.select(both, dr.square(d - ref), 0.0)) / n
+                if cfg.depth_loss == "l2":
+                    n = dr.maximum(dr.sum(dr.select(both, 1.0, 0.0)), 1.0)
+                    ld = dr.sum(dr.select(both, dr.square(d - ref), 0.0)) / n
+                else:
+                    # the pixels outside ``both`` add constants (no gradient)
+                    # in the paper's form; they are left out of the value
+                    ld = dr.sum(dr.select(both, dr.sqrt(dr.square(d - ref) + 1e-8), 0.0)) / dr.width(d)
                 loss_v = loss_v + cfg.w_depth * ld / len(views)
                 l_depth += float(ld[0]) / len(views)
             # a view may carry no gradient (zero weights, nothing visible)

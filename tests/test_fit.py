@@ -281,15 +281,43 @@ def test_learning_rate_decay(tmp_path):
     assert float(plain.opt.state["object.sdf"][2]) == pytest.approx(0.02)
 
 
+@pytest.mark.parametrize("kind", ["l2", "norm"])
+def test_depth_loss_forms(tmp_path, kind):
+    """``depth_loss`` 'l2': mean squared depth difference over the pixels
+    covered in both; 'norm' (the paper's code): mean over all pixels of
+    sqrt(dt^2 + 1e-8) on the pixels covered in both. Both recomputed here
+    from the scene's own intersections, for the views the step draws."""
+    from mi_flexicubes import render as R
+
+    cfg = small(iters=4, snapshot_every=0, depth_loss=kind, batch=3)
+    rec = Reconstruction(SPOT, str(tmp_path / kind), cfg)
+    rec.params.update(rec.opt)
+    rng = np.random.default_rng([cfg.seed, 0])
+    views = rng.choice(len(rec.poses), size=cfg.batch, replace=False)
+    want = []
+    for v in views:
+        d, hit = R.render_depth(rec.scene, int(v))
+        d, hit, ref = np.asarray(d), np.asarray(hit), rec.ref_depth[int(v)].ravel()
+        both = hit & (ref > 0)
+        assert both.sum() > 50
+        diff = d[both] - ref[both]
+        want.append(np.mean(diff ** 2) if kind == "l2" else np.sum(np.sqrt(diff ** 2 + 1e-8)) / d.size)
+    rec.step(0)
+    assert rec.history[0][3] == pytest.approx(np.mean(want), rel=2e-3)
+    with pytest.raises(RunError, match="depth_loss"):
+        Reconstruction(SPOT, str(tmp_path / "bad"), small(depth_loss="l1"))
+
+
 def test_cli_fit_sdf_loss_options(tmp_path):
     from mi_flexicubes.cli import main
 
     out = tmp_path / "cli"
     assert main(["fit", SPOT, "--res", "12", "--iters", "3", "--views", "2", "--image-size", "24", "--batch", "1",
                  "--w-sdf", "100", "--sdf-loss", "mesh", "--sdf-samples", "64", "--lr-decay", "5e-4",
-                 "--out", str(out)]) == 0
+                 "--depth-loss", "norm", "--out", str(out)]) == 0
     cfg = json.loads((out / "run.json").read_text())["run"]["config"]
-    assert (cfg["w_sdf"], cfg["sdf_loss"], cfg["sdf_samples"], cfg["lr_decay"]) == (100.0, "mesh", 64, 5e-4)
+    assert (cfg["w_sdf"], cfg["sdf_loss"], cfg["sdf_samples"], cfg["lr_decay"], cfg["depth_loss"]) == \
+        (100.0, "mesh", 64, 5e-4, "norm")
     hist = np.asarray(json.loads((out / "metrics.json").read_text())["final_losses"])
     assert hist[6] > 0
 
