@@ -212,8 +212,8 @@ def main(argv=None):
                     help="learning rates times 10^(-D * iteration) (default 2e-4, the paper's code; 0: constant)")
     fp.add_argument("--no-depth", dest="depth", action="store_false", default=None)
     fp.add_argument("--depth-loss", dest="depth_loss", choices=["l2", "norm"], default=None,
-                    help="depth term: mean squared difference on pixels covered in both (l2, the default) or "
-                         "the per-pixel |difference| averaged over all pixels (norm, as the paper's benchmark code)")
+                    help="depth term: the per-pixel |difference| averaged over all pixels (norm, the default, as "
+                         "the paper's benchmark code) or the mean squared difference on pixels covered in both (l2)")
     fp.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=None)
     fp.add_argument("--refine-at", dest="refine_at", type=int, nargs="+", default=None,
                     help="iterations at which to refine the grid adaptively (an octree): the surface cells "

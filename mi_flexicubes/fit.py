@@ -6,17 +6,17 @@ FlexiCubes parameters (SDF, deformation, alpha, beta, gamma) of a
 match the references:
 
 .. math::
-    L = \lambda_m \lVert M - \hat M \rVert_1 + \lambda_d \lVert D - \hat D \rVert_2^2
+    L = \lambda_m \lVert M - \hat M \rVert_1 + \lambda_d L_{depth}(D, \hat D)
       + \lambda_{dev} \overline{L_{dev}} + \lambda_{sign}(t) L_{sign}
       + \lambda_w L_w \;[+\; \lambda_{sdf} L_{sdf}]
 
 * masks ``M`` from ``prb_projective`` (silhouette gradients), depth ``D``
   through a differentiable ray-triangle intersection (:mod:`.render`), on
-  pixels covered in both; ``depth_loss='l2'`` is the mean squared
-  difference over those pixels, ``'norm'`` the paper's benchmark code:
-  :math:`\frac{1}{HW}\sum_{p} \sqrt{(D_p - \hat D_p)^2 + 10^{-8}}`, the per-pixel
-  norm of the difference of the surface points (on one camera ray, the
-  difference of the distances along it), averaged over all pixels;
+  pixels covered in both; ``depth_loss='norm'`` (default) is the paper's
+  benchmark code, :math:`\frac{1}{HW}\sum_{p} \sqrt{(D_p - \hat D_p)^2 + 10^{-8}}`:
+  the per-pixel norm of the difference of the surface points (on one
+  camera ray, the difference of the distances along it), averaged over all
+  pixels; ``'l2'`` the mean squared difference over the covered pixels;
 * ``L_dev``: the paper's regulariser (mean over dual vertices);
 * ``L_sign``: binary cross-entropy of each end of every grid edge whose ends
   differ in sign against the other end's sign (the FlexiCubes sign
@@ -91,11 +91,11 @@ class FitConfig:
     lr_decay: float = 2e-4
     w_mask: float = 1.0
     w_depth: float = 10.0
-    #: the depth term: 'l2', the mean squared depth difference over the pixels
-    #: covered in both; 'norm', the paper's benchmark code: the per-pixel norm
+    #: the depth term: 'norm', the paper's benchmark code: the per-pixel norm
     #: of the difference of the surface points, ``sqrt(dt^2 + 1e-8)`` (= |dt|
-    #: along one ray), averaged over all pixels
-    depth_loss: str = "l2"
+    #: along one ray), averaged over all pixels; 'l2', the mean squared depth
+    #: difference over the pixels covered in both
+    depth_loss: str = "norm"
     w_dev: float = 0.5
     w_sign_start: float = 0.2
     w_sign_end: float = 0.01

@@ -17,7 +17,8 @@ Writes its sections of docs/benchmarks.md.
     .venv/bin/python scripts/bench_fit.py --skip-timing --views 64 --batch 8 --image-size 256 --meshes block featuretype
 
 ``--runs DIR`` keeps each quality run in ``DIR/<mesh>-sdf<weight>-<views>v``
-(``-<size>px`` appended for ``--image-size`` other than 128);
+(``-<size>px`` appended for ``--image-size`` other than 128, ``-depth-l2``
+for ``--depth-loss l2``);
 ``--rescore --runs DIR`` (same mesh and SDF options) fits nothing and
 measures those runs' ``mesh.ply`` again with the current metrics;
 ``--calibration`` measures each reference against itself.
@@ -133,13 +134,17 @@ def timing(size, iters=6):
 #: the quality runs' image size unless --image-size says otherwise (the fit's
 #: default); run folders and the docs section name any other size
 QUALITY_SIZE = 128
+#: the depth term of the quality runs unless --depth-loss says otherwise;
+#: run folders and the docs section name the other one
+QUALITY_DEPTH = "norm"
 
 
-def run_name(name, w_sdf, views, size=QUALITY_SIZE):
-    return f"{name}-sdf{int(w_sdf)}-{views}v" + ("" if size == QUALITY_SIZE else f"-{size}px")
+def run_name(name, w_sdf, views, size=QUALITY_SIZE, depth_loss=QUALITY_DEPTH):
+    return (f"{name}-sdf{int(w_sdf)}-{views}v" + ("" if size == QUALITY_SIZE else f"-{size}px")
+            + ("" if depth_loss == QUALITY_DEPTH else f"-depth-{depth_loss}"))
 
 
-def quality(mesh, iters, w_sdf, views=8, batch=4, run_dir=None, size=QUALITY_SIZE):
+def quality(mesh, iters, w_sdf, views=8, batch=4, run_dir=None, size=QUALITY_SIZE, depth_loss=QUALITY_DEPTH):
     from mi_flexicubes.fit import FitConfig, fit
 
     run_dir = run_dir or os.path.join(tempfile.mkdtemp(), "run")
@@ -147,7 +152,7 @@ def quality(mesh, iters, w_sdf, views=8, batch=4, run_dir=None, size=QUALITY_SIZ
     # a run already in --runs (same options, else fit refuses) is continued
     # from its checkpoint, or only finished again if it was complete
     rep = fit(mesh, run_dir, FitConfig(res=64, iters=iters, views=views, batch=batch,
-                                       image_size=size, w_sdf=w_sdf), progress=False,
+                                       image_size=size, w_sdf=w_sdf, depth_loss=depth_loss), progress=False,
               resume=os.path.isdir(run_dir))
     rep["seconds"] = time.perf_counter() - t
     return rep
@@ -241,6 +246,9 @@ def main():
     ap.add_argument("--batch", type=int, default=4, help="views rendered per iteration (default 4)")
     ap.add_argument("--image-size", dest="image_size", type=int, default=QUALITY_SIZE,
                     help=f"reference and render size of the quality runs (default {QUALITY_SIZE})")
+    ap.add_argument("--depth-loss", dest="depth_loss", choices=("l2", "norm"), default=QUALITY_DEPTH,
+                    help=f"the fit's depth term in the quality runs (default {QUALITY_DEPTH}, the fit's default "
+                         "and the paper's benchmark code; see docs/reconstruction.md)")
     ap.add_argument("--runs", default=None,
                     help="keep the quality runs in this folder (one sub-folder per mesh and setting; default: "
                          "temporary folders); runs already there are resumed (finished ones only re-measured)")
@@ -310,9 +318,10 @@ def main():
         path = mesh_path(name)
         both = a.sdf_loss is None or name in a.sdf_loss
         for w_sdf in ([0.0, a.w_sdf] if both else [a.w_sdf] if a.sdf == "on" else [0.0]):
-            run_dir = os.path.join(a.runs, run_name(name, w_sdf, a.views, a.image_size)) if a.runs else None
+            run_dir = (os.path.join(a.runs, run_name(name, w_sdf, a.views, a.image_size, a.depth_loss))
+                       if a.runs else None)
             r = (rescore(path, run_dir) if a.rescore
-                 else quality(path, a.iters, w_sdf, a.views, a.batch, run_dir, a.image_size))
+                 else quality(path, a.iters, w_sdf, a.views, a.batch, run_dir, a.image_size, a.depth_loss))
             m = r["metrics"]
             results[(name, w_sdf)] = m
             print(name, w_sdf, json.dumps(m), flush=True)
@@ -330,18 +339,20 @@ def main():
                      if m[k] is not None and (m[k] <= paper if low else m[k] >= paper)})
         summary.append(f"- {names[k]} (paper {paper:.3g}): {', '.join(ok) if ok else 'none'}")
     section = "fit-quality" + ("" if a.views == 8 else f"-{a.views}-views") + (
-        "" if a.image_size == QUALITY_SIZE else f"-{a.image_size}px")
+        "" if a.image_size == QUALITY_SIZE else f"-{a.image_size}px") + (
+        "" if a.depth_loss == QUALITY_DEPTH else f"-depth-{a.depth_loss}")
     title = "## Reconstruction quality at 64^3" + ("" if a.views == 8 else f", {a.views} views") + (
-        "" if a.image_size == QUALITY_SIZE else f", {a.image_size}^2 images")
+        "" if a.image_size == QUALITY_SIZE else f", {a.image_size}^2 images") + (
+        "" if a.depth_loss == QUALITY_DEPTH else f", depth loss `{a.depth_loss}`")
     when = ("metrics measured again by `--rescore` on the meshes of runs of this script" if a.rescore
             else "runs")
     write_section(section, "\n".join([
         title,
         "",
         f"Written by `scripts/bench_fit.py` ({time.strftime('%Y-%m-%d')}; {when}), {a.iters} iterations, "
-        f"{a.views} views of {a.image_size}^2 ({a.batch} per iteration), mask + depth losses and the "
-        "regularisers with their "
-        "defaults (`mi_flexicubes/fit.py`); shapes scaled to a longest side of 1.8 in [-1, 1]^3 for the fit. "
+        f"{a.views} views of {a.image_size}^2 ({a.batch} per iteration), mask + depth losses "
+        f"(depth term `{a.depth_loss}`) and the regularisers with their defaults (`mi_flexicubes/fit.py`); "
+        "shapes scaled to a longest side of 1.8 in [-1, 1]^3 for the fit. "
         + METRICS_TEXT + " `edge points`: the reconstruction's / the reference's.",
         "",
         "| mesh | SDF loss | CD | F1 | ECD | ECD L1 | EF1 | IN>5 % | SA<10 % | non-manifold e / v | edge points | "
