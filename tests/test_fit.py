@@ -306,6 +306,8 @@ def test_depth_loss_forms(tmp_path, kind):
     assert rec.history[0][3] == pytest.approx(np.mean(want), rel=2e-3)
     with pytest.raises(RunError, match="depth_loss"):
         Reconstruction(SPOT, str(tmp_path / "bad"), small(depth_loss="l1"))
+    assert not (tmp_path / "bad").exists()
+    assert FitConfig().depth_loss == "norm"  # the paper's form is the default
 
 
 def test_cli_fit_sdf_loss_options(tmp_path):
@@ -314,10 +316,10 @@ def test_cli_fit_sdf_loss_options(tmp_path):
     out = tmp_path / "cli"
     assert main(["fit", SPOT, "--res", "12", "--iters", "3", "--views", "2", "--image-size", "24", "--batch", "1",
                  "--w-sdf", "100", "--sdf-loss", "mesh", "--sdf-samples", "64", "--lr-decay", "5e-4",
-                 "--depth-loss", "norm", "--out", str(out)]) == 0
+                 "--depth-loss", "l2", "--out", str(out)]) == 0
     cfg = json.loads((out / "run.json").read_text())["run"]["config"]
     assert (cfg["w_sdf"], cfg["sdf_loss"], cfg["sdf_samples"], cfg["lr_decay"], cfg["depth_loss"]) == \
-        (100.0, "mesh", 64, 5e-4, "norm")
+        (100.0, "mesh", 64, 5e-4, "l2")
     hist = np.asarray(json.loads((out / "metrics.json").read_text())["final_losses"])
     assert hist[6] > 0
 
