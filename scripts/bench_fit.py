@@ -139,9 +139,20 @@ QUALITY_SIZE = 128
 QUALITY_DEPTH = "norm"
 
 
+def _non_default(size, depth_loss):
+    """``(suffix, title words)`` of each quality setting that differs from its
+    default: the suffix goes on run folders and the docs section's name, the
+    words on its title."""
+    out = []
+    if size != QUALITY_SIZE:
+        out.append((f"-{size}px", f", {size}^2 images"))
+    if depth_loss != QUALITY_DEPTH:
+        out.append((f"-depth-{depth_loss}", f", depth loss `{depth_loss}`"))
+    return out
+
+
 def run_name(name, w_sdf, views, size=QUALITY_SIZE, depth_loss=QUALITY_DEPTH):
-    return (f"{name}-sdf{int(w_sdf)}-{views}v" + ("" if size == QUALITY_SIZE else f"-{size}px")
-            + ("" if depth_loss == QUALITY_DEPTH else f"-depth-{depth_loss}"))
+    return f"{name}-sdf{int(w_sdf)}-{views}v" + "".join(s for s, _ in _non_default(size, depth_loss))
 
 
 def quality(mesh, iters, w_sdf, views=8, batch=4, run_dir=None, size=QUALITY_SIZE, depth_loss=QUALITY_DEPTH):
@@ -338,12 +349,10 @@ def main():
         ok = sorted({f"{n}" + ("" if w else " (no SDF loss)") for (n, w), m in results.items()
                      if m[k] is not None and (m[k] <= paper if low else m[k] >= paper)})
         summary.append(f"- {names[k]} (paper {paper:.3g}): {', '.join(ok) if ok else 'none'}")
-    section = "fit-quality" + ("" if a.views == 8 else f"-{a.views}-views") + (
-        "" if a.image_size == QUALITY_SIZE else f"-{a.image_size}px") + (
-        "" if a.depth_loss == QUALITY_DEPTH else f"-depth-{a.depth_loss}")
-    title = "## Reconstruction quality at 64^3" + ("" if a.views == 8 else f", {a.views} views") + (
-        "" if a.image_size == QUALITY_SIZE else f", {a.image_size}^2 images") + (
-        "" if a.depth_loss == QUALITY_DEPTH else f", depth loss `{a.depth_loss}`")
+    extra = _non_default(a.image_size, a.depth_loss)
+    section = "fit-quality" + ("" if a.views == 8 else f"-{a.views}-views") + "".join(s for s, _ in extra)
+    title = "## Reconstruction quality at 64^3" + ("" if a.views == 8 else f", {a.views} views") + "".join(
+        t for _, t in extra)
     when = ("metrics measured again by `--rescore` on the meshes of runs of this script" if a.rescore
             else "runs")
     write_section(section, "\n".join([
