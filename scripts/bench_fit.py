@@ -50,7 +50,8 @@ def plain_steps(size, batch, iters=6, rounds=3):
 
     d = tempfile.mkdtemp()
     rec = F.Reconstruction(os.path.join(BUNDLED, "spot.obj"), os.path.join(d, "run"),
-                           F.FitConfig(res=64, iters=1000, views=8, image_size=size, batch=batch))
+                           F.FitConfig(res=64, iters=1000, views=8, image_size=size, batch=batch,
+                                       depth_loss=QUALITY_DEPTH))
     per_round, every = [], []
     it = 0
     for r in range(rounds):
@@ -74,7 +75,8 @@ def timing(size, iters=6):
 
     d = tempfile.mkdtemp()
     rec = F.Reconstruction(os.path.join(BUNDLED, "spot.obj"), os.path.join(d, "run"),
-                           F.FitConfig(res=64, iters=1000, views=8, image_size=size, batch=8))
+                           F.FitConfig(res=64, iters=1000, views=8, image_size=size, batch=8,
+                                       depth_loss=QUALITY_DEPTH))
     phases = {k: [] for k in ("extraction", "scene update", "render", "backward", "total")}
     for it in range(2):  # warm-up
         rec.step(it)
@@ -302,7 +304,8 @@ def main():
             f"Written by `scripts/bench_fit.py` ({time.strftime('%Y-%m-%d')}). Machine: {info}.",
             "",
             "64^3 grid, spot.obj, all 8 views rendered per iteration (`batch 8`), `prb_projective` with "
-            "sppi = sppc = 0, spp 4, spp_grad 1, sppp 1, guiding none, plus the differentiable depth pass. "
+            f"sppi = sppc = 0, spp 4, spp_grad 1, sppp 1, guiding none, plus the differentiable depth pass "
+            f"(depth term `{QUALITY_DEPTH}`). "
             "`step` is the plain time of one iteration: the median of 18 (3 rounds of 6 after 2 warm-up "
             "ones; the rounds' medians in brackets). The split is measured "
             "separately with the device synchronised after every phase, which serialises work and inflates the "
