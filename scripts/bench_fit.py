@@ -20,7 +20,9 @@ Writes its sections of docs/benchmarks.md.
 (``-<size>px`` appended for ``--image-size`` other than 128, ``-depth-l2``
 for ``--depth-loss l2``);
 ``--rescore --runs DIR`` (same mesh and SDF options) fits nothing and
-measures those runs' ``mesh.ply`` again with the current metrics;
+measures those runs' ``mesh.ply`` again with the current metrics (a run
+whose recorded options or reference differ from the script's is refused,
+so a run made with ``mi-flexicubes fit`` and the same options counts);
 ``--calibration`` measures each reference against itself.
 """
 
@@ -158,31 +160,53 @@ def run_name(name, w_sdf, views, size=QUALITY_SIZE, depth_loss=QUALITY_DEPTH):
 
 
 def quality(mesh, iters, w_sdf, views=8, batch=4, run_dir=None, size=QUALITY_SIZE, depth_loss=QUALITY_DEPTH):
-    from mi_flexicubes.fit import FitConfig, fit
+    from mi_flexicubes.fit import fit
 
     run_dir = run_dir or os.path.join(tempfile.mkdtemp(), "run")
     t = time.perf_counter()
     # a run already in --runs (same options, else fit refuses) is continued
     # from its checkpoint, or only finished again if it was complete
-    rep = fit(mesh, run_dir, FitConfig(res=64, iters=iters, views=views, batch=batch,
-                                       image_size=size, w_sdf=w_sdf, depth_loss=depth_loss), progress=False,
+    rep = fit(mesh, run_dir, quality_config(iters, w_sdf, views, batch, size, depth_loss), progress=False,
               resume=os.path.isdir(run_dir))
     rep["seconds"] = time.perf_counter() - t
     return rep
 
 
-def rescore(mesh, run_dir):
+def quality_config(iters, w_sdf, views, batch, size, depth_loss):
+    """The FitConfig of one quality run."""
+    from mi_flexicubes.fit import FitConfig
+
+    return FitConfig(res=64, iters=iters, views=views, batch=batch, image_size=size, w_sdf=w_sdf,
+                     depth_loss=depth_loss)
+
+
+def rescore(mesh, run_dir, cfg):
     """The report of a finished run in ``run_dir`` with its metrics measured
-    again (current mi_flexicubes.metrics) on its mesh.ply."""
+    again (current mi_flexicubes.metrics) on its mesh.ply. The run's recorded
+    options must be ``cfg`` (a FitConfig), wherever the run was made."""
+    import dataclasses
+
     import trimesh
 
-    from mi_flexicubes.fit import load_reference_mesh
+    from mi_flexicubes.fit import _sha, load_reference_mesh
     from mi_flexicubes.metrics import mesh_metrics
 
     if not os.path.isfile(os.path.join(run_dir, "mesh.ply")):
         sys.exit(f"--rescore: no finished run in {run_dir} (run without --rescore, same options, first)")
     with open(os.path.join(run_dir, "metrics.json")) as fh:
         rep = json.load(fh)
+    want = json.loads(json.dumps(dataclasses.asdict(cfg)))  # as JSON stores it (tuples become lists)
+    want.pop("tets")  # an extra output at the end, not part of the optimisation
+    have = rep.get("config", {})
+    diff = [f"{k} {have[k]!r} there, {want[k]!r} here" for k in want if k in have and have[k] != want[k]]
+    run_json = os.path.join(run_dir, "run.json")
+    if os.path.isfile(run_json):
+        with open(run_json) as fh:
+            ident = json.load(fh)["run"].get("reference_id")
+        if ident is not None and ident != _sha(mesh):
+            diff.append(f"reference {ident} there, {_sha(mesh)} ({mesh}) here")
+    if diff:
+        sys.exit(f"--rescore: the run in {run_dir} was made with other options: " + "; ".join(diff))
     rv, rf, scale, center = load_reference_mesh(mesh)
     tm = trimesh.load(os.path.join(run_dir, "mesh.ply"), process=False)
     rep["metrics"] = mesh_metrics((np.asarray(tm.vertices) - center) * scale, np.asarray(tm.faces), rv, rf)
@@ -334,7 +358,8 @@ def main():
         for w_sdf in ([0.0, a.w_sdf] if both else [a.w_sdf] if a.sdf == "on" else [0.0]):
             run_dir = (os.path.join(a.runs, run_name(name, w_sdf, a.views, a.image_size, a.depth_loss))
                        if a.runs else None)
-            r = (rescore(path, run_dir) if a.rescore
+            r = (rescore(path, run_dir, quality_config(a.iters, w_sdf, a.views, a.batch, a.image_size,
+                                                       a.depth_loss)) if a.rescore
                  else quality(path, a.iters, w_sdf, a.views, a.batch, run_dir, a.image_size, a.depth_loss))
             m = r["metrics"]
             results[(name, w_sdf)] = m
@@ -356,7 +381,8 @@ def main():
     section = "fit-quality" + ("" if a.views == 8 else f"-{a.views}-views") + "".join(s for s, _ in extra)
     title = "## Reconstruction quality at 64^3" + ("" if a.views == 8 else f", {a.views} views") + "".join(
         t for _, t in extra)
-    when = ("metrics measured again by `--rescore` on the meshes of runs of this script" if a.rescore
+    when = ("metrics measured again by `--rescore` on the meshes of runs with this script's options, "
+            "checked against each run's recorded ones" if a.rescore
             else "runs")
     write_section(section, "\n".join([
         title,
