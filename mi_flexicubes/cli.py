@@ -208,6 +208,9 @@ def main(argv=None):
                          "signed distance to the extracted mesh (mesh, as the paper's benchmark code)")
     fp.add_argument("--sdf-samples", dest="sdf_samples", type=int, default=None,
                     help="SDF-loss points per iteration with --sdf-loss mesh (default 1000)")
+    fp.add_argument("--sdf-scale", dest="sdf_scale", type=float, default=None,
+                    help="with --sdf-loss grid: fit the grid SDF to this multiple of the reference's distance "
+                         "(default in docs/reconstruction.md)")
     fp.add_argument("--lr-decay", dest="lr_decay", type=float, default=None,
                     help="learning rates times 10^(-D * iteration) (default 2e-4, the paper's code; 0: constant)")
     fp.add_argument("--no-depth", dest="depth", action="store_false", default=None)

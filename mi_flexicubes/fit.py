@@ -28,7 +28,14 @@ match the references:
 * ``L_sdf`` (optional, closed reference meshes only): mean squared
   difference of a predicted SDF and the reference SDF at random points (the
   paper's benchmark used weight 2000). ``sdf_loss='grid'`` (default) predicts
-  with the grid SDF, trilinearly interpolated (20k points per iteration);
+  with the grid SDF, trilinearly interpolated (20k points per iteration),
+  as a multiple of the distance: :math:`\overline{(s(p)/k - d(p))^2}` with
+  ``k = sdf_scale`` (default 4). The surface does not depend on the scale of the grid
+  SDF (a zero crossing on a grid edge is at the ratio of its ends' values),
+  but how the optimisation moves it does: fitted to the plain distance
+  (``k = 1``) the grid SDF is shallow, and the creases come out with more
+  thin triangles than without the SDF loss, whose SDF the images make
+  steeper on their own;
   ``'mesh'`` with the signed distance to the extracted training mesh
   (:mod:`.closest_point`, sign by ray parity in the scene), as the paper's
   benchmark code does, at ``sdf_samples`` points (1000: half uniform in the
@@ -107,6 +114,12 @@ class FitConfig:
     #: benchmark code does, at ``sdf_samples`` points
     sdf_loss: str = "grid"
     sdf_samples: int = 1000  #: SDF-loss points per iteration with sdf_loss 'mesh' (half uniform, half near the surface)
+    #: with sdf_loss 'grid': the grid SDF is fitted to this multiple of the
+    #: reference's signed distance (the loss is measured in distance units,
+    #: so ``w_sdf`` keeps its meaning); 1 fits the distance itself. 4: near
+    #: the surface, the grid SDF of fits without the SDF loss is about 3.5
+    #: times as steep as the distance (docs/reconstruction.md)
+    sdf_scale: float = 4.0
     init: str = "sphere"
     checkpoint_every: int = 100
     snapshot_every: int = 50
@@ -343,6 +356,11 @@ class Reconstruction:
             raise RunError(f"sdf_loss: expected 'mesh' or 'grid', got {cfg.sdf_loss!r}")
         if not (isinstance(cfg.sdf_samples, int) and 2 <= cfg.sdf_samples <= 30000):
             raise RunError(f"sdf_samples: expected an integer in [2, 30000], got {cfg.sdf_samples!r}")
+        if not (isinstance(cfg.sdf_scale, (int, float)) and np.isfinite(cfg.sdf_scale) and cfg.sdf_scale > 0):
+            raise RunError(f"sdf_scale: expected a number > 0, got {cfg.sdf_scale!r}")
+        if cfg.sdf_loss == "mesh" and cfg.sdf_scale != FitConfig.sdf_scale:
+            raise RunError("sdf_scale: applies to the grid SDF loss (sdf_loss 'grid'); the mesh SDF loss "
+                           "compares distances to the extracted mesh")
         if cfg.tets and cfg.refine_at:
             raise RunError("tets: tetrahedral output needs the uniform grid; on the octree of --refine-at "
                            "it is not implemented")
@@ -627,7 +645,8 @@ class Reconstruction:
 
     def _sdf_loss(self, rng, result, sdf, octree, s_c):
         """Mean squared difference of the predicted and the reference SDF at
-        random points of the pool (see :meth:`_sdf_points`)."""
+        random points of the pool (see :meth:`_sdf_points`); with the grid SDF,
+        of ``s / sdf_scale`` and the reference."""
         cfg = self.cfg
         if cfg.sdf_loss == "mesh":
             half = len(self.sdf_pts) // 2
@@ -645,6 +664,7 @@ class Reconstruction:
                 pred = trilinear(self.shape.fc, sdf, p)
             else:
                 pred = self._octree_trilinear(octree, s_c, pick)
+            pred = pred * dr.opaque(mi.Float, 1.0 / cfg.sdf_scale)
         return dr.mean(dr.square(pred - mi.Float(self.sdf_vals[pick])))
 
     def _sdf_points(self):

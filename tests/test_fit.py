@@ -227,6 +227,40 @@ def test_sdf_loss_on_a_closed_mesh(tmp_path):
     assert report["reference_closed"] is True and hist[6] > 0
 
 
+def _trilinear_numpy(grid, values, P):
+    """Trilinear interpolation of per-vertex ``values`` (x fastest) at ``P``."""
+    nx, ny, nz = (int(r) + 1 for r in grid.res)
+    S = values.reshape(nz, ny, nx)
+    u = np.clip((P - grid.bbox_min) / grid.cell, 0, np.asarray(grid.res, float) - 1e-4)
+    i = np.floor(u).astype(int)
+    t = u - i
+    out = np.zeros(len(P))
+    for dz in (0, 1):
+        for dy in (0, 1):
+            for dx in (0, 1):
+                w = (t[:, 0] if dx else 1 - t[:, 0]) * (t[:, 1] if dy else 1 - t[:, 1]) * \
+                    (t[:, 2] if dz else 1 - t[:, 2])
+                out += w * S[i[:, 2] + dz, i[:, 1] + dy, i[:, 0] + dx]
+    return out
+
+
+@pytest.mark.parametrize("scale", [1.0, 4.0])
+def test_grid_sdf_loss_fits_a_multiple_of_the_distance(tmp_path, scale):
+    """The grid SDF loss is mean((s(p) / sdf_scale - d(p))^2) over 20k pool
+    points, s the trilinearly interpolated grid SDF, d the reference's."""
+    rec = Reconstruction(SPOT, str(tmp_path / "g"), small(w_sdf=2000.0, sdf_scale=scale, snapshot_every=0))
+    rec.params.update(rec.opt)
+    sdf = rec.opt["object.sdf"]
+    ls = rec._sdf_loss(np.random.default_rng(0), rec.shape.result, sdf, None, None)
+    pick = np.random.default_rng(0).choice(len(rec.sdf_pts), size=20000, replace=False)
+    pred = _trilinear_numpy(rec.shape.fc.grid, np.asarray(sdf.numpy(), float), rec.sdf_pts[pick])
+    want = np.mean((pred / scale - rec.sdf_vals[pick]) ** 2)
+    assert float(ls[0]) == pytest.approx(want, rel=1e-3)
+    # the scale matters here (the sphere the fit starts from is not k times spot's distance)
+    other = np.mean((pred / (5.0 - scale) - rec.sdf_vals[pick]) ** 2)
+    assert abs(other - want) > 0.05 * want
+
+
 def test_mesh_sdf_loss_is_the_signed_distance_to_the_extracted_mesh(tmp_path):
     """The 'mesh' SDF loss compares the reference SDF with the signed distance
     to the training mesh being optimised (exact distance, parity sign), and
@@ -322,6 +356,11 @@ def test_cli_fit_sdf_loss_options(tmp_path):
         (100.0, "mesh", 64, 5e-4, "l2")
     hist = np.asarray(json.loads((out / "metrics.json").read_text())["final_losses"])
     assert hist[6] > 0
+    out = tmp_path / "cli-scale"
+    assert main(["fit", SPOT, "--res", "12", "--iters", "2", "--views", "2", "--image-size", "24", "--batch", "1",
+                 "--w-sdf", "100", "--sdf-scale", "3", "--out", str(out)]) == 0
+    cfg = json.loads((out / "run.json").read_text())["run"]["config"]
+    assert (cfg["sdf_loss"], cfg["sdf_scale"]) == ("grid", 3.0)
 
 
 def test_vanishing_surface_is_a_clear_error(tmp_path):
@@ -390,6 +429,11 @@ def test_refine_options_are_checked(tmp_path):
         Reconstruction(SPOT, str(tmp_path / "d"), small(w_sdf=1.0, sdf_loss="points"))
     with pytest.raises(RunError, match="sdf_samples"):
         Reconstruction(SPOT, str(tmp_path / "e"), small(w_sdf=1.0, sdf_samples=0))
+    with pytest.raises(RunError, match="sdf_scale"):
+        Reconstruction(SPOT, str(tmp_path / "g"), small(w_sdf=1.0, sdf_scale=0.0))
+    with pytest.raises(RunError, match="sdf_scale: applies to the grid"):
+        Reconstruction(SPOT, str(tmp_path / "h"), small(w_sdf=1.0, sdf_loss="mesh", sdf_scale=3.0))
+    assert not (tmp_path / "g").exists() and not (tmp_path / "h").exists()
 
 
 def test_split_backward_of_the_refinement_window_equals_one_backward():
