@@ -30,12 +30,14 @@ match the references:
   paper's benchmark used weight 2000). ``sdf_loss='grid'`` (default) predicts
   with the grid SDF, trilinearly interpolated (20k points per iteration),
   as a multiple of the distance: :math:`\overline{(s(p)/k - d(p))^2}` with
-  ``k = sdf_scale`` (default 4). The surface does not depend on the scale of the grid
-  SDF (a zero crossing on a grid edge is at the ratio of its ends' values),
-  but how the optimisation moves it does: fitted to the plain distance
-  (``k = 1``) the grid SDF is shallow, and the creases come out with more
-  thin triangles than without the SDF loss, whose SDF the images make
-  steeper on their own;
+  ``k = sdf_scale`` (default 4). The surface does not depend on the scale
+  of the grid SDF (a zero crossing on a grid edge is at the ratio of its
+  ends' values), but the terms that act on the values themselves do: the
+  sign regulariser's logits are k times larger, and an Adam step (about
+  ``lr_sdf`` in the values) moves the surface k times less far. Fits without
+  the SDF loss end 2.8 to 3.5 times steeper than the distance near the
+  surface, and ``k = 4`` leaves fewer thin triangles at creases than
+  ``k = 1`` (docs/reconstruction.md);
   ``'mesh'`` with the signed distance to the extracted training mesh
   (:mod:`.closest_point`, sign by ray parity in the scene), as the paper's
   benchmark code does, at ``sdf_samples`` points (1000: half uniform in the
@@ -117,7 +119,7 @@ class FitConfig:
     #: with sdf_loss 'grid': the grid SDF is fitted to this multiple of the
     #: reference's signed distance (the loss is measured in distance units,
     #: so ``w_sdf`` keeps its meaning); 1 fits the distance itself. 4: near
-    #: the surface, the grid SDF of fits without the SDF loss is about 3.5
+    #: the surface, the grid SDF of fits without the SDF loss is 2.8 to 3.5
     #: times as steep as the distance (docs/reconstruction.md)
     sdf_scale: float = 4.0
     init: str = "sphere"
