@@ -378,6 +378,7 @@ def main():
                      if m[k] is not None and (m[k] <= paper if low else m[k] >= paper)})
         summary.append(f"- {names[k]} (paper {paper:.3g}): {', '.join(ok) if ok else 'none'}")
     extra = _non_default(a.image_size, a.depth_loss)
+    sdf_scale = quality_config(a.iters, a.w_sdf, a.views, a.batch, a.image_size, a.depth_loss).sdf_scale
     section = "fit-quality" + ("" if a.views == 8 else f"-{a.views}-views") + "".join(s for s, _ in extra)
     title = "## Reconstruction quality at 64^3" + ("" if a.views == 8 else f", {a.views} views") + "".join(
         t for _, t in extra)
@@ -390,7 +391,8 @@ def main():
         f"Written by `scripts/bench_fit.py` ({time.strftime('%Y-%m-%d')}; {when}), {a.iters} iterations, "
         f"{a.views} views of {a.image_size}^2 ({a.batch} per iteration), mask + depth losses "
         f"(depth term `{a.depth_loss}`) and the regularisers with their defaults (`mi_flexicubes/fit.py`); "
-        "shapes scaled to a longest side of 1.8 in [-1, 1]^3 for the fit. "
+        f"the SDF loss, where on, on the grid SDF fitted to {sdf_scale:g} times the reference's distance "
+        "(`sdf_scale`); shapes scaled to a longest side of 1.8 in [-1, 1]^3 for the fit. "
         + METRICS_TEXT + " `edge points`: the reconstruction's / the reference's.",
         "",
         "| mesh | SDF loss | CD | F1 | ECD | ECD L1 | EF1 | IN>5 % | SA<10 % | non-manifold e / v | edge points | "
