@@ -21,8 +21,9 @@ Writes its sections of docs/benchmarks.md.
 for ``--depth-loss l2``);
 ``--rescore --runs DIR`` (same mesh and SDF options) fits nothing and
 measures those runs' ``mesh.ply`` again with the current metrics (a run
-whose recorded options or reference differ from the script's is refused,
-so a run made with ``mi-flexicubes fit`` and the same options counts);
+whose recorded options or reference differ from the script's, or that
+does not record one, is refused, so a run made with ``mi-flexicubes fit``
+and the same options counts);
 ``--calibration`` measures each reference against itself.
 """
 
@@ -199,6 +200,10 @@ def rescore(mesh, run_dir, cfg):
     want.pop("tets")  # an extra output at the end, not part of the optimisation
     have = rep.get("config", {})
     diff = [f"{k} {have[k]!r} there, {want[k]!r} here" for k in want if k in have and have[k] != want[k]]
+    # an option the run's version did not record differs, unless it cannot
+    # have acted (the SDF loss's scale in a run without the SDF loss)
+    diff += [f"{k} (not recorded) there, {want[k]!r} here" for k in want if k not in have
+             and not (k == "sdf_scale" and not have.get("w_sdf"))]
     run_json = os.path.join(run_dir, "run.json")
     if os.path.isfile(run_json):
         with open(run_json) as fh:
