@@ -32,12 +32,13 @@ match the references:
   as a multiple of the distance: :math:`\overline{(s(p)/k - d(p))^2}` with
   ``k = sdf_scale`` (default 4). The surface does not depend on the scale
   of the grid SDF (a zero crossing on a grid edge is at the ratio of its
-  ends' values), but the terms that act on the values themselves do: the
-  sign regulariser's logits are k times larger, and an Adam step (about
-  ``lr_sdf`` in the values) moves the surface k times less far. Fits without
+  ends' values), but the optimisation does: the sign regulariser's logits
+  and the size of an Adam step relative to the values change with it, and
+  from the unit-scale initial SDF the values grow towards k times the
+  distance during the run. Measured (docs/reconstruction.md): fits without
   the SDF loss end 2.8 to 3.5 times steeper than the distance near the
-  surface, and ``k = 4`` leaves fewer thin triangles at creases than
-  ``k = 1`` (docs/reconstruction.md);
+  surface; ``k = 4`` leaves fewer thin triangles at creases than ``k = 1``,
+  and an initial SDF scaled by k as well does not;
   ``'mesh'`` with the signed distance to the extracted training mesh
   (:mod:`.closest_point`, sign by ray parity in the scene), as the paper's
   benchmark code does, at ``sdf_samples`` points (1000: half uniform in the
@@ -118,9 +119,10 @@ class FitConfig:
     sdf_samples: int = 1000  #: SDF-loss points per iteration with sdf_loss 'mesh' (half uniform, half near the surface)
     #: with sdf_loss 'grid': the grid SDF is fitted to this multiple of the
     #: reference's signed distance (the loss is measured in distance units,
-    #: so ``w_sdf`` keeps its meaning); 1 fits the distance itself. 4: near
-    #: the surface, the grid SDF of fits without the SDF loss is 2.8 to 3.5
-    #: times as steep as the distance (docs/reconstruction.md)
+    #: so ``w_sdf`` keeps its meaning); 1 fits the distance itself. 4 left
+    #: fewer thin triangles at creases than 1 (near the surface, fits without
+    #: the SDF loss end 2.8 to 3.5 times as steep as the distance;
+    #: docs/reconstruction.md)
     sdf_scale: float = 4.0
     init: str = "sphere"
     checkpoint_every: int = 100
