@@ -207,9 +207,9 @@ def rescore(mesh, run_dir, cfg):
     run_json = os.path.join(run_dir, "run.json")
     if os.path.isfile(run_json):
         with open(run_json) as fh:
-            ident = json.load(fh)["run"].get("reference_id")
-        if ident is not None and ident != _sha(mesh):
-            diff.append(f"reference {ident} there, {_sha(mesh)} ({mesh}) here")
+            ident, here = json.load(fh)["run"].get("reference_id"), _sha(mesh)
+        if ident is not None and ident != here:
+            diff.append(f"reference {ident} there, {here} ({mesh}) here")
     if diff:
         sys.exit(f"--rescore: the run in {run_dir} was made with other options: " + "; ".join(diff))
     rv, rf, scale, center = load_reference_mesh(mesh)
