@@ -24,7 +24,11 @@ about ``sqrt(area / n_points)`` apart (3e-3 for a unit-diagonal block), see
   within ``edge_radius`` (0.004) whose normal makes ``|cos| < edge_cos``
   (0.2, an angle above 78.5 degrees) with theirs: points on sharp creases.
   ``ecd`` squared like CD, ``ecd_l1`` plain; EF1 at ``tau_edge`` (0.005).
-  Undefined (None) where the reference has no edge points; EF1 = 0 where
+  ``ecd`` is the paper's ECD: the protocol's evaluation code
+  (``eval_cd_nc_f1_ecd_ef1.py`` of Neural Dual Contouring) squares the edge
+  points' distances as it does the surface points'. ``ecd_l1`` has no
+  published counterpart. Undefined (None) where the reference has no edge
+  points (that code scores such a shape ECD 0 and EF1 1); EF1 = 0 where
   only the reconstruction has none.
 * **IN>5**: percentage of A's sample points whose normal deviates by more than
   5 degrees from the normal at the nearest point of B.

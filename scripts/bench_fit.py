@@ -237,7 +237,9 @@ METRICS_TEXT = (
     "that gives the reference's bounding box a diagonal of 1; 100k points each; CD the sum of the two mean "
     "squared nearest-neighbour distances (CD L1 with plain distances); F1 at 0.003; edge points: samples "
     "with a neighbour within 0.004 whose normal is more than 78.5 degrees off (|cos| < 0.2); ECD squared "
-    "like CD, ECD L1 plain, EF1 at 0.005; ECD/EF1 undefined ('-') where the reference has no edge points.")
+    "like CD (the paper's ECD: the protocol's evaluation code squares the edge distances too), ECD L1 plain "
+    "(no published counterpart), EF1 at 0.005; ECD/EF1 undefined ('-') where the reference has no edge "
+    "points (that code scores such a shape ECD 0, EF1 1).")
 
 
 def calibration(names, write_section):
@@ -374,11 +376,11 @@ def main():
                         f"{m['in_gt_5deg_pct']:.1f} | {m['sa_lt_10deg_pct']:.2f} | "
                         f"{m['non_manifold_edges']} / {m['non_manifold_vertices']} | "
                         f"{m['edge_points_reconstruction']} / {m['edge_points_reference']} | {r['faces']} |")
-    lower = dict(cd=True, f1=False, ecd=True, ecd_l1=True, ef1=False, sa_lt_10deg_pct=True)
-    names = dict(cd="CD", f1="F1", ecd="ECD (squared)", ecd_l1="ECD (L1)", ef1="EF1", sa_lt_10deg_pct="SA<10")
+    lower = dict(cd=True, f1=False, ecd=True, ef1=False, sa_lt_10deg_pct=True)
+    names = dict(cd="CD", f1="F1", ecd="ECD", ef1="EF1", sa_lt_10deg_pct="SA<10")
     summary = []
     for k, low in lower.items():
-        paper = PAPER["ecd" if k == "ecd_l1" else k]
+        paper = PAPER[k]
         ok = sorted({f"{n}" + ("" if w else " (no SDF loss)") for (n, w), m in results.items()
                      if m[k] is not None and (m[k] <= paper if low else m[k] >= paper)})
         summary.append(f"- {names[k]} (paper {paper:.3g}): {', '.join(ok) if ok else 'none'}")
@@ -405,7 +407,7 @@ def main():
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
         *rows,
         f"| paper, Table 2, FlexiCubes 64^3 | yes | {PAPER['cd']:.3g} | {PAPER['f1']:.2f} | {PAPER['ecd']:.3g} "
-        f"(which of the two is not stated) | | {PAPER['ef1']:.2f} | - | {PAPER['sa_lt_10deg_pct']:.2f} | 0 / 0 | - | - |",
+        f"| - | {PAPER['ef1']:.2f} | - | {PAPER['sa_lt_10deg_pct']:.2f} | 0 / 0 | - | - |",
         "",
         "At or better than the paper's row, per metric (rows with the SDF loss unless marked):",
         "",
