@@ -542,7 +542,8 @@ class Reconstruction:
         l_mask = l_depth = 0.0
         for j, view in enumerate(views):
             seed = int(rng.integers(0, 2**31 - 1))
-            m = R.render_mask(self.scene, int(view), self.params, spp=cfg.spp, spp_grad=cfg.spp_grad, seed=seed)
+            m = R.render_mask(self.scene, int(view), self.render_params, spp=cfg.spp, spp_grad=cfg.spp_grad,
+                              seed=seed)
             lm = dr.mean(dr.abs(m.array - self.ref_mask_t[view]))
             loss_v = cfg.w_mask * lm / len(views)
             if self.ref_depth_t is not None:
@@ -626,6 +627,11 @@ class Reconstruction:
     def _new_optimizer(self):
         cfg = self.cfg
         self.params = mi.traverse(self.scene)
+        # the renders are given only the vertex buffer: ``mi.render`` turns
+        # the parameters it gets into a dict on every call, and the scene's
+        # full list grows with every camera of the rig (8 per sensor)
+        self.render_params = mi.traverse(self.scene)
+        self.render_params.keep(["object.vertex_positions"])
         self.opt = mi.ad.Adam(lr=cfg.lr_weights)
         for k in self.keys:
             self.opt[k] = self.params[k]

@@ -80,6 +80,30 @@ def test_mask_gradient_matches_finite_differences():
         assert abs(fd - g[i]) < 0.25 * abs(g[i]), (i, g[i], fd)
 
 
+def test_mask_gradient_needs_only_the_vertex_buffer_in_params():
+    """The fit hands ``mi.render`` a parameter set holding only the vertex
+    buffer (the full one grows with the rig); its gradient is the same."""
+    views = R.fibonacci_views(12, 3.2)
+    scene = mi.load_dict(R.mask_scene_dict({"type": "flexicubes", "resolution": 12}, views, 32, 40.0))
+    full = mi.traverse(scene)
+    only = mi.traverse(scene)
+    only.keep(["object.vertex_positions"])
+    assert len(only) == 1 and len(full) > 8 * len(views)
+    vb = dr.detach(scene.shapes()[0].vertex_positions_buffer())
+    dr.enable_grad(vb)
+    full["object.vertex_positions"] = vb
+    full.update()
+    w = mi.Float(np.random.default_rng(1).uniform(0.5, 1.5, 32 * 32).astype(np.float32))
+    grads = []
+    for params in (full, only):
+        m = R.render_mask(scene, 5, params, spp=4, spp_grad=4, seed=2)
+        dr.backward(dr.sum(m.array * w))
+        grads.append(dr.grad(vb).numpy().copy())
+        dr.clear_grad(vb)
+    assert np.abs(grads[0]).max() > 1e-3
+    np.testing.assert_allclose(grads[1], grads[0], atol=1e-6 * np.abs(grads[0]).max() + 1e-9)
+
+
 def test_depth_is_differentiable_and_exact():
     views = R.fibonacci_views(2, 3.2)
     scene = mi.load_dict(R.mask_scene_dict({"type": "flexicubes", "resolution": 12}, views, 32, 40.0))
