@@ -211,6 +211,9 @@ def main(argv=None):
     fp.add_argument("--sdf-scale", dest="sdf_scale", type=float, default=None,
                     help="with --sdf-loss grid: fit the grid SDF to this multiple of the reference's distance "
                          "(default in docs/reconstruction.md)")
+    fp.add_argument("--w-dev", dest="w_dev", type=float, default=None,
+                    help="weight of the L_dev regulariser (default 0.5, the paper's benchmark code; see "
+                         "docs/reconstruction.md for the SDF loss)")
     fp.add_argument("--lr-decay", dest="lr_decay", type=float, default=None,
                     help="learning rates times 10^(-D * iteration) (default 2e-4, the paper's code; 0: constant)")
     fp.add_argument("--no-depth", dest="depth", action="store_false", default=None)

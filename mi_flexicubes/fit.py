@@ -352,6 +352,14 @@ class Reconstruction:
             raise RunError(f"refine_fraction: expected a number in (0, 1], got {cfg.refine_fraction}")
         if cfg.w_sdf > 0 and os.path.isdir(reference):
             raise RunError("w_sdf: the SDF loss needs a reference mesh, not images")
+        for name in ("w_mask", "w_depth", "w_dev", "w_sign_start", "w_sign_end", "w_weights", "w_sdf"):
+            w = getattr(cfg, name)
+            if not (isinstance(w, (int, float)) and np.isfinite(w) and w >= 0):
+                raise RunError(f"{name}: expected a weight >= 0, got {w!r}")
+        for name in ("lr_sdf", "lr_deform", "lr_weights"):
+            lr = getattr(cfg, name)
+            if not (isinstance(lr, (int, float)) and np.isfinite(lr) and lr > 0):
+                raise RunError(f"{name}: expected a learning rate > 0, got {lr!r}")
         if not (np.isfinite(cfg.lr_decay) and cfg.lr_decay >= 0):
             raise RunError(f"lr_decay: expected a number >= 0, got {cfg.lr_decay!r}")
         if cfg.depth_loss not in ("l2", "norm"):

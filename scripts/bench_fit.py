@@ -18,7 +18,7 @@ Writes its sections of docs/benchmarks.md.
 
 ``--runs DIR`` keeps each quality run in ``DIR/<mesh>-sdf<weight>-<views>v``
 (``-<size>px`` appended for ``--image-size`` other than 128, ``-depth-l2``
-for ``--depth-loss l2``);
+for ``--depth-loss l2``, ``-dev<W>`` for ``--w-dev W``);
 ``--rescore --runs DIR`` (same mesh and SDF options) fits nothing and
 measures those runs' ``mesh.ply`` again with the current metrics (a run
 whose recorded options or reference differ from the script's, or that
@@ -144,41 +144,45 @@ QUALITY_SIZE = 128
 QUALITY_DEPTH = "norm"
 
 
-def _non_default(size, depth_loss):
+def _non_default(size, depth_loss, w_dev=None):
     """``(suffix, title words)`` of each quality setting that differs from its
-    default: the suffix goes on run folders and the docs section's name, the
-    words on its title."""
+    default (``w_dev`` None: the fit's default): the suffix goes on run
+    folders and the docs section's name, the words on its title."""
     out = []
     if size != QUALITY_SIZE:
         out.append((f"-{size}px", f", {size}^2 images"))
     if depth_loss != QUALITY_DEPTH:
         out.append((f"-depth-{depth_loss}", f", depth loss `{depth_loss}`"))
+    if w_dev is not None:
+        out.append((f"-dev{w_dev:g}", f", L_dev weight {w_dev:g}"))
     return out
 
 
-def run_name(name, w_sdf, views, size=QUALITY_SIZE, depth_loss=QUALITY_DEPTH):
-    return f"{name}-sdf{int(w_sdf)}-{views}v" + "".join(s for s, _ in _non_default(size, depth_loss))
+def run_name(name, w_sdf, views, size=QUALITY_SIZE, depth_loss=QUALITY_DEPTH, w_dev=None):
+    return f"{name}-sdf{int(w_sdf)}-{views}v" + "".join(s for s, _ in _non_default(size, depth_loss, w_dev))
 
 
-def quality(mesh, iters, w_sdf, views=8, batch=4, run_dir=None, size=QUALITY_SIZE, depth_loss=QUALITY_DEPTH):
+def quality(mesh, iters, w_sdf, views=8, batch=4, run_dir=None, size=QUALITY_SIZE, depth_loss=QUALITY_DEPTH,
+            w_dev=None):
     from mi_flexicubes.fit import fit
 
     run_dir = run_dir or os.path.join(tempfile.mkdtemp(), "run")
     t = time.perf_counter()
     # a run already in --runs (same options, else fit refuses) is continued
     # from its checkpoint, or only finished again if it was complete
-    rep = fit(mesh, run_dir, quality_config(iters, w_sdf, views, batch, size, depth_loss), progress=False,
+    rep = fit(mesh, run_dir, quality_config(iters, w_sdf, views, batch, size, depth_loss, w_dev), progress=False,
               resume=os.path.isdir(run_dir))
     rep["seconds"] = time.perf_counter() - t
     return rep
 
 
-def quality_config(iters, w_sdf, views, batch, size, depth_loss):
-    """The FitConfig of one quality run."""
+def quality_config(iters, w_sdf, views, batch, size, depth_loss, w_dev=None):
+    """The FitConfig of one quality run (``w_dev`` None: the default)."""
     from mi_flexicubes.fit import FitConfig
 
+    extra = {} if w_dev is None else dict(w_dev=w_dev)
     return FitConfig(res=64, iters=iters, views=views, batch=batch, image_size=size, w_sdf=w_sdf,
-                     depth_loss=depth_loss)
+                     depth_loss=depth_loss, **extra)
 
 
 def rescore(mesh, run_dir, cfg):
@@ -293,6 +297,8 @@ def main():
     ap.add_argument("--depth-loss", dest="depth_loss", choices=("l2", "norm"), default=QUALITY_DEPTH,
                     help=f"the fit's depth term in the quality runs (default {QUALITY_DEPTH}, the fit's default "
                          "and the paper's benchmark code; see docs/reconstruction.md)")
+    ap.add_argument("--w-dev", dest="w_dev", type=float, default=None,
+                    help="weight of L_dev in the quality runs (default: the fit's, the paper's 0.5)")
     ap.add_argument("--runs", default=None,
                     help="keep the quality runs in this folder (one sub-folder per mesh and setting; default: "
                          "temporary folders); runs already there are resumed (finished ones only re-measured)")
@@ -305,6 +311,8 @@ def main():
         ap.error(f"--image-size: expected at least 16 pixels, got {a.image_size}")
     if not a.w_sdf > 0:
         ap.error(f"--w-sdf: expected a weight > 0, got {a.w_sdf}")
+    if a.w_dev is not None and not (np.isfinite(a.w_dev) and a.w_dev >= 0):
+        ap.error(f"--w-dev: expected a weight >= 0, got {a.w_dev}")
     if a.rescore and not a.runs:
         ap.error("--rescore needs --runs DIR (the folder of the finished runs)")
     import mi_flexicubes as mf
@@ -363,11 +371,12 @@ def main():
         path = mesh_path(name)
         both = a.sdf_loss is None or name in a.sdf_loss
         for w_sdf in ([0.0, a.w_sdf] if both else [a.w_sdf] if a.sdf == "on" else [0.0]):
-            run_dir = (os.path.join(a.runs, run_name(name, w_sdf, a.views, a.image_size, a.depth_loss))
+            run_dir = (os.path.join(a.runs, run_name(name, w_sdf, a.views, a.image_size, a.depth_loss, a.w_dev))
                        if a.runs else None)
             r = (rescore(path, run_dir, quality_config(a.iters, w_sdf, a.views, a.batch, a.image_size,
-                                                       a.depth_loss)) if a.rescore
-                 else quality(path, a.iters, w_sdf, a.views, a.batch, run_dir, a.image_size, a.depth_loss))
+                                                       a.depth_loss, a.w_dev)) if a.rescore
+                 else quality(path, a.iters, w_sdf, a.views, a.batch, run_dir, a.image_size, a.depth_loss,
+                              a.w_dev))
             m = r["metrics"]
             results[(name, w_sdf)] = m
             print(name, w_sdf, json.dumps(m), flush=True)
@@ -384,7 +393,9 @@ def main():
         ok = sorted({f"{n}" + ("" if w else " (no SDF loss)") for (n, w), m in results.items()
                      if m[k] is not None and (m[k] <= paper if low else m[k] >= paper)})
         summary.append(f"- {names[k]} (paper {paper:.3g}): {', '.join(ok) if ok else 'none'}")
-    extra = _non_default(a.image_size, a.depth_loss)
+    from mi_flexicubes.fit import FitConfig
+
+    extra = _non_default(a.image_size, a.depth_loss, a.w_dev)
     sdf_scale = quality_config(a.iters, a.w_sdf, a.views, a.batch, a.image_size, a.depth_loss).sdf_scale
     section = "fit-quality" + ("" if a.views == 8 else f"-{a.views}-views") + "".join(s for s, _ in extra)
     title = "## Reconstruction quality at 64^3" + ("" if a.views == 8 else f", {a.views} views") + "".join(
@@ -397,7 +408,9 @@ def main():
         "",
         f"Written by `scripts/bench_fit.py` ({time.strftime('%Y-%m-%d')}; {when}), {a.iters} iterations, "
         f"{a.views} views of {a.image_size}^2 ({a.batch} per iteration), mask + depth losses "
-        f"(depth term `{a.depth_loss}`) and the regularisers with their defaults (`mi_flexicubes/fit.py`); "
+        f"(depth term `{a.depth_loss}`) and the regularisers with their defaults (`mi_flexicubes/fit.py`)"
+        + ("" if a.w_dev is None else f", except L_dev's weight, {a.w_dev:g} instead of {FitConfig.w_dev:g}")
+        + "; "
         f"the SDF loss, where on, on the grid SDF fitted to {sdf_scale:g} times the reference's distance "
         "(`sdf_scale`); shapes scaled to a longest side of 1.8 in [-1, 1]^3 for the fit. "
         + METRICS_TEXT + " `edge points`: the reconstruction's / the reference's.",

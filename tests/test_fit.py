@@ -361,6 +361,10 @@ def test_cli_fit_sdf_loss_options(tmp_path):
                  "--w-sdf", "100", "--sdf-scale", "3", "--out", str(out)]) == 0
     cfg = json.loads((out / "run.json").read_text())["run"]["config"]
     assert (cfg["sdf_loss"], cfg["sdf_scale"]) == ("grid", 3.0)
+    out = tmp_path / "cli-dev"
+    assert main(["fit", SPOT, "--res", "12", "--iters", "2", "--views", "2", "--image-size", "24", "--batch", "1",
+                 "--w-dev", "2", "--out", str(out)]) == 0
+    assert json.loads((out / "run.json").read_text())["run"]["config"]["w_dev"] == 2.0
 
 
 def test_vanishing_surface_is_a_clear_error(tmp_path):
@@ -434,6 +438,15 @@ def test_refine_options_are_checked(tmp_path):
     with pytest.raises(RunError, match="sdf_scale: applies to the grid"):
         Reconstruction(SPOT, str(tmp_path / "h"), small(w_sdf=1.0, sdf_loss="mesh", sdf_scale=3.0))
     assert not (tmp_path / "g").exists() and not (tmp_path / "h").exists()
+
+
+@pytest.mark.parametrize("option", [dict(w_dev=-1.0), dict(w_sdf=float("nan")), dict(w_mask=float("inf")),
+                                    dict(lr_sdf=0.0), dict(lr_weights=-0.01)])
+def test_negative_or_non_finite_weights_are_refused(tmp_path, option):
+    (name, value), = option.items()
+    with pytest.raises(RunError, match=f"{name}: expected a (weight >= 0|learning rate > 0), got"):
+        Reconstruction(SPOT, str(tmp_path / "w"), small(**option))
+    assert not (tmp_path / "w").exists()
 
 
 def test_split_backward_of_the_refinement_window_equals_one_backward():
