@@ -106,6 +106,9 @@ class FitConfig:
     #: along one ray), averaged over all pixels; 'l2', the mean squared depth
     #: difference over the pixels covered in both
     depth_loss: str = "norm"
+    #: weight of L_dev (the paper's benchmark: 0.5). With the SDF loss, 4
+    #: left fewer thin triangles at creases; without it, 2 recovered less of
+    #: featuretype's surface (docs/reconstruction.md)
     w_dev: float = 0.5
     w_sign_start: float = 0.2
     w_sign_end: float = 0.01

@@ -15,6 +15,7 @@ Writes its sections of docs/benchmarks.md.
     .venv/bin/python scripts/bench_fit.py [--iters 1000] [--meshes spot block ...] [--skip-quality]
     .venv/bin/python scripts/bench_fit.py --skip-timing --views 64 --batch 8 --sdf on --sdf-loss block featuretype
     .venv/bin/python scripts/bench_fit.py --skip-timing --views 64 --batch 8 --image-size 256 --meshes block featuretype
+    .venv/bin/python scripts/bench_fit.py --skip-timing --views 64 --batch 8 --sdf on --sdf-loss none --w-dev 4
 
 ``--runs DIR`` keeps each quality run in ``DIR/<mesh>-sdf<weight>-<views>v``
 (``-<size>px`` appended for ``--image-size`` other than 128, ``-depth-l2``
