@@ -163,16 +163,16 @@ def run_name(name, w_sdf, views, size=QUALITY_SIZE, depth_loss=QUALITY_DEPTH, w_
     return f"{name}-sdf{int(w_sdf)}-{views}v" + "".join(s for s, _ in _non_default(size, depth_loss, w_dev))
 
 
-def quality(mesh, iters, w_sdf, views=8, batch=4, run_dir=None, size=QUALITY_SIZE, depth_loss=QUALITY_DEPTH,
-            w_dev=None):
+def quality(mesh, cfg, run_dir=None):
+    """One quality run of ``mesh`` with ``cfg`` (a FitConfig, see
+    :func:`quality_config`), kept in ``run_dir`` if given."""
     from mi_flexicubes.fit import fit
 
     run_dir = run_dir or os.path.join(tempfile.mkdtemp(), "run")
     t = time.perf_counter()
     # a run already in --runs (same options, else fit refuses) is continued
     # from its checkpoint, or only finished again if it was complete
-    rep = fit(mesh, run_dir, quality_config(iters, w_sdf, views, batch, size, depth_loss, w_dev), progress=False,
-              resume=os.path.isdir(run_dir))
+    rep = fit(mesh, run_dir, cfg, progress=False, resume=os.path.isdir(run_dir))
     rep["seconds"] = time.perf_counter() - t
     return rep
 
@@ -374,10 +374,8 @@ def main():
         for w_sdf in ([0.0, a.w_sdf] if both else [a.w_sdf] if a.sdf == "on" else [0.0]):
             run_dir = (os.path.join(a.runs, run_name(name, w_sdf, a.views, a.image_size, a.depth_loss, a.w_dev))
                        if a.runs else None)
-            r = (rescore(path, run_dir, quality_config(a.iters, w_sdf, a.views, a.batch, a.image_size,
-                                                       a.depth_loss, a.w_dev)) if a.rescore
-                 else quality(path, a.iters, w_sdf, a.views, a.batch, run_dir, a.image_size, a.depth_loss,
-                              a.w_dev))
+            cfg = quality_config(a.iters, w_sdf, a.views, a.batch, a.image_size, a.depth_loss, a.w_dev)
+            r = rescore(path, run_dir, cfg) if a.rescore else quality(path, cfg, run_dir)
             m = r["metrics"]
             results[(name, w_sdf)] = m
             print(name, w_sdf, json.dumps(m), flush=True)
@@ -397,7 +395,6 @@ def main():
     from mi_flexicubes.fit import FitConfig
 
     extra = _non_default(a.image_size, a.depth_loss, a.w_dev)
-    sdf_scale = quality_config(a.iters, a.w_sdf, a.views, a.batch, a.image_size, a.depth_loss).sdf_scale
     section = "fit-quality" + ("" if a.views == 8 else f"-{a.views}-views") + "".join(s for s, _ in extra)
     title = "## Reconstruction quality at 64^3" + ("" if a.views == 8 else f", {a.views} views") + "".join(
         t for _, t in extra)
@@ -412,7 +409,7 @@ def main():
         f"(depth term `{a.depth_loss}`) and the regularisers with their defaults (`mi_flexicubes/fit.py`)"
         + ("" if a.w_dev is None else f", except L_dev's weight, {a.w_dev:g} instead of {FitConfig.w_dev:g}")
         + "; "
-        f"the SDF loss, where on, on the grid SDF fitted to {sdf_scale:g} times the reference's distance "
+        f"the SDF loss, where on, on the grid SDF fitted to {FitConfig.sdf_scale:g} times the reference's distance "
         "(`sdf_scale`); shapes scaled to a longest side of 1.8 in [-1, 1]^3 for the fit. "
         + METRICS_TEXT + " `edge points`: the reconstruction's / the reference's.",
         "",
