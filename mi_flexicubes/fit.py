@@ -353,26 +353,24 @@ class Reconstruction:
             raise RunError(f"refine_at: expected iterations in [1, {cfg.iters}), got {list(cfg.refine_at)}")
         if not 0.0 < cfg.refine_fraction <= 1.0:
             raise RunError(f"refine_fraction: expected a number in (0, 1], got {cfg.refine_fraction}")
+        # finite numbers with a lower bound: (options, what is expected, whether 0 is allowed)
+        for names, what, zero_ok in (
+                (("w_mask", "w_depth", "w_dev", "w_sign_start", "w_sign_end", "w_weights", "w_sdf"),
+                 "a weight >= 0", True),
+                (("lr_sdf", "lr_deform", "lr_weights"), "a learning rate > 0", False),
+                (("lr_decay",), "a number >= 0", True), (("sdf_scale",), "a number > 0", False)):
+            for name in names:
+                x = getattr(cfg, name)
+                if not (isinstance(x, (int, float)) and np.isfinite(x) and (x >= 0 if zero_ok else x > 0)):
+                    raise RunError(f"{name}: expected {what}, got {x!r}")
         if cfg.w_sdf > 0 and os.path.isdir(reference):
             raise RunError("w_sdf: the SDF loss needs a reference mesh, not images")
-        for name in ("w_mask", "w_depth", "w_dev", "w_sign_start", "w_sign_end", "w_weights", "w_sdf"):
-            w = getattr(cfg, name)
-            if not (isinstance(w, (int, float)) and np.isfinite(w) and w >= 0):
-                raise RunError(f"{name}: expected a weight >= 0, got {w!r}")
-        for name in ("lr_sdf", "lr_deform", "lr_weights"):
-            lr = getattr(cfg, name)
-            if not (isinstance(lr, (int, float)) and np.isfinite(lr) and lr > 0):
-                raise RunError(f"{name}: expected a learning rate > 0, got {lr!r}")
-        if not (np.isfinite(cfg.lr_decay) and cfg.lr_decay >= 0):
-            raise RunError(f"lr_decay: expected a number >= 0, got {cfg.lr_decay!r}")
         if cfg.depth_loss not in ("l2", "norm"):
             raise RunError(f"depth_loss: expected 'l2' or 'norm', got {cfg.depth_loss!r}")
         if cfg.sdf_loss not in ("mesh", "grid"):
             raise RunError(f"sdf_loss: expected 'mesh' or 'grid', got {cfg.sdf_loss!r}")
         if not (isinstance(cfg.sdf_samples, int) and 2 <= cfg.sdf_samples <= 30000):
             raise RunError(f"sdf_samples: expected an integer in [2, 30000], got {cfg.sdf_samples!r}")
-        if not (isinstance(cfg.sdf_scale, (int, float)) and np.isfinite(cfg.sdf_scale) and cfg.sdf_scale > 0):
-            raise RunError(f"sdf_scale: expected a number > 0, got {cfg.sdf_scale!r}")
         if cfg.sdf_loss == "mesh" and cfg.sdf_scale != FitConfig.sdf_scale:
             raise RunError("sdf_scale: applies to the grid SDF loss (sdf_loss 'grid'); the mesh SDF loss "
                            "compares distances to the extracted mesh")
