@@ -216,20 +216,29 @@ def mesh_metrics(v, f, v_ref, f_ref, n_points: int = 100_000, tau: float = 0.003
     the factor applied to both meshes."""
     from scipy.spatial import cKDTree
 
-    if normalize not in ("diagonal", None):
-        raise ValueError(f"normalize: expected 'diagonal' or None, got {normalize!r}")
+    pa, na, pb, nb, scale = _normalized_samples(v, f, v_ref, f_ref, n_points, normalize, seed)
     v = np.asarray(v, np.float64)
-    v_ref = np.asarray(v_ref, np.float64)
-    center, scale = normalization(v_ref) if normalize else (np.zeros(3), 1.0)
-    vn, vrn = (v - center) * scale, (v_ref - center) * scale
-    pa, na = sample_surface(vn, f, n_points, seed)
-    pb, nb = sample_surface(vrn, f_ref, n_points, seed + 1)
     da, ja = cKDTree(pb).query(pa)
     db, _ = cKDTree(pa).query(pb)
     out = dict(normalize=normalize, scale=float(scale),
                cd=float(np.mean(da ** 2) + np.mean(db ** 2)), cd_l1=float(np.mean(da) + np.mean(db)),
                f1=_f1(da, db, tau))
+    out.update(_edge_scores(pa, na, pb, nb, tau_edge, edge_radius, edge_cos))
+    cos = np.abs(np.einsum("ij,ij->i", na, nb[ja]))
+    out["in_gt_5deg_pct"] = float(100 * np.mean(cos < np.cos(np.radians(5.0))))
+    out["sa_lt_10deg_pct"] = float(100 * np.mean(triangle_min_angles(v, f) < 10.0))
+    out.update(manifold_defects(v, f))
+    out.update(faces=int(len(f)), self_intersecting_edges=self_intersecting_edges(v, f))
+    return out
+
+
+def _edge_scores(pa, na, pb, nb, tau_edge, edge_radius, edge_cos) -> dict:
+    """ECD, ECD L1, EF1 and the edge-point counts of the samples ``(pa,
+    na)`` of A and ``(pb, nb)`` of B (see the module docstring)."""
+    from scipy.spatial import cKDTree
+
     ea, eb = edge_points(pa, na, edge_radius, edge_cos), edge_points(pb, nb, edge_radius, edge_cos)
+    out = dict(edge_points_reconstruction=int(ea.sum()), edge_points_reference=int(eb.sum()))
     if eb.sum() and ea.sum():
         dea, _ = cKDTree(pb[eb]).query(pa[ea])
         deb, _ = cKDTree(pa[ea]).query(pb[eb])
@@ -237,10 +246,31 @@ def mesh_metrics(v, f, v_ref, f_ref, n_points: int = 100_000, tau: float = 0.003
                    ef1=_f1(dea, deb, tau_edge))
     else:
         out.update(ecd=None, ecd_l1=None, ef1=0.0 if eb.sum() else None)
-    cos = np.abs(np.einsum("ij,ij->i", na, nb[ja]))
-    out["in_gt_5deg_pct"] = float(100 * np.mean(cos < np.cos(np.radians(5.0))))
-    out["sa_lt_10deg_pct"] = float(100 * np.mean(triangle_min_angles(v, f) < 10.0))
-    out.update(manifold_defects(v, f))
-    out.update(edge_points_reconstruction=int(ea.sum()), edge_points_reference=int(eb.sum()),
-               faces=int(len(f)), self_intersecting_edges=self_intersecting_edges(v, f))
     return out
+
+
+def edge_metrics(v, f, v_ref, f_ref, n_points: int = 100_000, tau_edge: float = 0.005,
+                 edge_radius: float = 0.004, edge_cos: float = 0.2, normalize: str | None = "diagonal",
+                 seed: int = 0) -> dict:
+    """Only the edge metrics of :func:`mesh_metrics` (``ecd``, ``ecd_l1``,
+    ``ef1``, ``edge_points_reconstruction``, ``edge_points_reference``),
+    from the same samples: equal to its values for the same arguments and
+    ``seed``. Cheap enough to repeat over seeds, which is how to tell a
+    reconstruction's ECD/EF1 from sampling noise where a reference has only
+    a few edge points (``docs/benchmarks.md``, "ECD and EF1 across sampling
+    seeds")."""
+    pa, na, pb, nb, _ = _normalized_samples(v, f, v_ref, f_ref, n_points, normalize, seed)
+    return _edge_scores(pa, na, pb, nb, tau_edge, edge_radius, edge_cos)
+
+
+def _normalized_samples(v, f, v_ref, f_ref, n_points, normalize, seed):
+    """``(pa, na, pb, nb, scale)``: samples of A (seed ``seed``) and B (seed
+    ``seed + 1``) in the frame chosen by ``normalize``."""
+    if normalize not in ("diagonal", None):
+        raise ValueError(f"normalize: expected 'diagonal' or None, got {normalize!r}")
+    v = np.asarray(v, np.float64)
+    v_ref = np.asarray(v_ref, np.float64)
+    center, scale = normalization(v_ref) if normalize else (np.zeros(3), 1.0)
+    pa, na = sample_surface((v - center) * scale, f, n_points, seed)
+    pb, nb = sample_surface((v_ref - center) * scale, f_ref, n_points, seed + 1)
+    return pa, na, pb, nb, scale

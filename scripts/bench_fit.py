@@ -25,7 +25,10 @@ measures those runs' ``mesh.ply`` again with the current metrics (a run
 whose recorded options or reference differ from the script's, or that
 does not record one, is refused, so a run made with ``mi-flexicubes fit``
 and the same options counts);
-``--calibration`` measures each reference against itself.
+``--calibration`` measures each reference against itself;
+``--edge-seeds N --runs DIR`` (same mesh and SDF options) fits nothing and
+scores ECD/EF1 over N samplings: those runs, each reference against itself
+and its exact SDF on the 64^3 grid.
 """
 
 from __future__ import annotations
@@ -190,15 +193,28 @@ def rescore(mesh, run_dir, cfg):
     """The report of a finished run in ``run_dir`` with its metrics measured
     again (current mi_flexicubes.metrics) on its mesh.ply. The run's recorded
     options must be ``cfg`` (a FitConfig), wherever the run was made."""
-    import dataclasses
-
     import trimesh
 
-    from mi_flexicubes.fit import _sha, load_reference_mesh
+    from mi_flexicubes.fit import load_reference_mesh
     from mi_flexicubes.metrics import mesh_metrics
 
+    rep = checked_run(mesh, run_dir, cfg, "--rescore")
+    rv, rf, scale, center = load_reference_mesh(mesh)
+    tm = trimesh.load(os.path.join(run_dir, "mesh.ply"), process=False)
+    rep["metrics"] = mesh_metrics((np.asarray(tm.vertices) - center) * scale, np.asarray(tm.faces), rv, rf)
+    return rep
+
+
+def checked_run(mesh, run_dir, cfg, option):
+    """The report (metrics.json) of the finished run in ``run_dir``, after
+    checking that its recorded options are ``cfg`` (a FitConfig) and its
+    reference is ``mesh``; exits naming ``option`` otherwise."""
+    import dataclasses
+
+    from mi_flexicubes.fit import _sha
+
     if not os.path.isfile(os.path.join(run_dir, "mesh.ply")):
-        sys.exit(f"--rescore: no finished run in {run_dir} (run without --rescore, same options, first)")
+        sys.exit(f"{option}: no finished run in {run_dir} (run without {option}, same options, first)")
     with open(os.path.join(run_dir, "metrics.json")) as fh:
         rep = json.load(fh)
     want = json.loads(json.dumps(dataclasses.asdict(cfg)))  # as JSON stores it (tuples become lists)
@@ -216,10 +232,7 @@ def rescore(mesh, run_dir, cfg):
         if ident is not None and ident != here:
             diff.append(f"reference {ident} there, {here} ({mesh}) here")
     if diff:
-        sys.exit(f"--rescore: the run in {run_dir} was made with other options: " + "; ".join(diff))
-    rv, rf, scale, center = load_reference_mesh(mesh)
-    tm = trimesh.load(os.path.join(run_dir, "mesh.ply"), process=False)
-    rep["metrics"] = mesh_metrics((np.asarray(tm.vertices) - center) * scale, np.asarray(tm.faces), rv, rf)
+        sys.exit(f"{option}: the run in {run_dir} was made with other options: " + "; ".join(diff))
     return rep
 
 
@@ -279,6 +292,92 @@ def calibration(names, write_section):
     ]))
 
 
+def exact_sdf_mesh(v, f, res=64):
+    """``(vertices, faces)``: FlexiCubes with its default weights (Dual
+    Marching Cubes) on the reference's signed distance at the vertices of a
+    ``res``^3 grid over [-1, 1]^3; what a ``res``^3 grid holds of the
+    reference without any fitting."""
+    import mi_flexicubes as mf
+    from mi_flexicubes.mesh_sdf import signed_distance
+
+    fc = mf.FlexiCubes(res)
+    pts = np.stack([c.numpy() for c in fc.grid_vertices], axis=1)
+    import mitsuba as mi
+
+    tm = fc.extract(mi.Float(signed_distance(v, f, pts).astype(np.float32))).to_trimesh()
+    return np.asarray(tm.vertices), np.asarray(tm.faces)
+
+
+def _spread(values, paper, lower):
+    """``median | min to max | k/n`` of per-seed values (None where undefined)
+    and how many meet the paper's value."""
+    x = [v for v in values if v is not None]
+    if not x:
+        return "- | - | -"
+    ok = sum(v <= paper if lower else v >= paper for v in x)
+    lo, hi = min(x), max(x)
+    p = "3g" if lower else "2f"
+    return f"{statistics.median(x):.{p}} | {lo:.{p}} to {hi:.{p}} | {ok}/{len(values)}"
+
+
+def edge_seeds(a, write_section):
+    """ECD and EF1 of each reference against itself, of the exact SDF on the
+    64^3 grid and of the finished runs in ``a.runs``, over ``a.edge_seeds``
+    samplings."""
+    import trimesh
+
+    from mi_flexicubes.fit import load_reference_mesh
+    from mi_flexicubes.metrics import edge_metrics
+
+    rows = []
+    for name in _mesh_list(a.meshes):
+        path = mesh_path(name)
+        rv, rf, scale, center = load_reference_mesh(path)
+        scored = [("the reference itself", rv, rf), ("exact SDF on the 64^3 grid, default weights",
+                                                     *exact_sdf_mesh(rv, rf))]
+        both = a.sdf_loss is None or name in a.sdf_loss
+        for w_sdf in ([0.0, a.w_sdf] if both else [a.w_sdf] if a.sdf == "on" else [0.0]):
+            run_dir = os.path.join(a.runs, run_name(name, w_sdf, a.views, a.image_size, a.depth_loss, a.w_dev))
+            cfg = quality_config(a.iters, w_sdf, a.views, a.batch, a.image_size, a.depth_loss, a.w_dev)
+            checked_run(path, run_dir, cfg, "--edge-seeds")
+            tm = trimesh.load(os.path.join(run_dir, "mesh.ply"), process=False)
+            scored.append((f"fit, SDF loss {f'{w_sdf:g}' if w_sdf else 'off'}",
+                           (np.asarray(tm.vertices) - center) * scale, np.asarray(tm.faces)))
+        for label, v, f in scored:
+            ms = [edge_metrics(v, f, rv, rf, seed=k) for k in range(a.edge_seeds)]
+            counts = (statistics.median(m["edge_points_reconstruction"] for m in ms),
+                      statistics.median(m["edge_points_reference"] for m in ms))
+            print(name, label, json.dumps(ms), flush=True)
+            rows.append(f"| {name} | {label} | {counts[0]:g} / {counts[1]:g} | "
+                        f"{_spread([m['ecd'] for m in ms], PAPER['ecd'], True)} | "
+                        f"{_spread([m['ef1'] for m in ms], PAPER['ef1'], False)} |")
+    extra = _non_default(a.image_size, a.depth_loss, a.w_dev)
+    section = "fit-edge-seeds" + ("" if a.views == 8 else f"-{a.views}-views") + "".join(s for s, _ in extra)
+    title = ("## ECD and EF1 across sampling seeds" + ("" if a.views == 8 else f", {a.views} views")
+             + "".join(t for _, t in extra))
+    write_section(section, "\n".join([
+        title,
+        "",
+        f"Written by `scripts/bench_fit.py --edge-seeds {a.edge_seeds}` ({time.strftime('%Y-%m-%d')}), on the "
+        f"finished runs of the quality section with the same options ({a.views} views, {a.batch} per iteration, "
+        f"{a.image_size}^2, depth term `{a.depth_loss}`"
+        + ("" if a.w_dev is None else f", L_dev weight {a.w_dev:g}") + "). Each mesh is scored against the "
+        "reference with `mi_flexicubes.metrics.edge_metrics` at seeds 0 to "
+        f"{a.edge_seeds - 1} (seed k samples the scored mesh, seed k + 1 the reference; seed 0 is the quality "
+        "tables' value): the median, the range, and at how many seeds the paper's value (ECD "
+        f"{PAPER['ecd']:.3g}, EF1 {PAPER['ef1']:.2f}) is met. `the reference itself` is a perfect "
+        "reconstruction; `exact SDF on the 64^3 grid` is FlexiCubes with its default weights on the "
+        "reference's signed distance at the grid's vertices (no fitting). `edge points`: medians, the scored "
+        "mesh's / the reference's. Where the reference has only a few edge points, the perfect reconstruction's "
+        "ECD and EF1 swing with the sampling, and a table's one seed says little.",
+        "",
+        "| mesh | scored | edge points | ECD median | ECD range | seeds ECD <= paper | EF1 median | EF1 range | "
+        "seeds EF1 >= paper |",
+        "|---|---|---|---|---|---|---|---|---|",
+        *rows,
+    ]))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--iters", type=int, default=1000)
@@ -305,6 +404,9 @@ def main():
                          "temporary folders); runs already there are resumed (finished ones only re-measured)")
     ap.add_argument("--rescore", action="store_true",
                     help="no fitting: measure the finished runs in --runs again with the current metrics")
+    ap.add_argument("--edge-seeds", dest="edge_seeds", type=int, default=0, metavar="N",
+                    help="no fitting: ECD and EF1 over N samplings of the finished runs in --runs (same options), "
+                         "of each reference against itself and of its exact SDF on the grid")
     ap.add_argument("--calibration", action="store_true",
                     help="only measure each reference against itself (the metrics' sampling floor)")
     a = ap.parse_args()
@@ -316,6 +418,9 @@ def main():
         ap.error(f"--w-dev: expected a weight >= 0, got {a.w_dev}")
     if a.rescore and not a.runs:
         ap.error("--rescore needs --runs DIR (the folder of the finished runs)")
+    if a.edge_seeds < 0 or (a.edge_seeds and not a.runs):
+        ap.error(f"--edge-seeds: expected a number of seeds >= 1 and --runs DIR, got {a.edge_seeds} "
+                 f"and {a.runs!r}")
     import mi_flexicubes as mf
 
     mf.select_variant("llvm_ad_rgb")
@@ -325,6 +430,9 @@ def main():
     info = machine_info()
     if a.calibration:
         calibration(a.meshes, write_section)
+        return 0
+    if a.edge_seeds:
+        edge_seeds(a, write_section)
         return 0
     if not a.skip_timing and not a.rescore:
         rows, plain = [], {}

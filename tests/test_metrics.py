@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from mi_flexicubes.metrics import (edge_points, manifold_defects, mesh_metrics, self_intersecting_edges,
+from mi_flexicubes.metrics import (edge_metrics, edge_points, manifold_defects, mesh_metrics, self_intersecting_edges,
                                    triangle_min_angles)
 
 
@@ -67,6 +67,23 @@ def test_edge_points_on_a_cube_not_on_a_sphere():
     assert ident["ef1"] > 0.5 and m["ef1"] == 0.0 and m["ecd"] is None
     sphere = mesh_metrics(ball.vertices, ball.faces, ball.vertices, ball.faces, n_points=50000)
     assert sphere["ef1"] is None and sphere["edge_points_reference"] == 0
+
+
+def test_edge_metrics_match_mesh_metrics_and_move_with_the_edges():
+    h = 0.5 / np.sqrt(3)
+    box = trimesh.creation.box(extents=(2 * h,) * 3)
+    keys = ("ecd", "ecd_l1", "ef1", "edge_points_reconstruction", "edge_points_reference")
+    moved = box.vertices + [0.03, 0, 0]
+    for seed in (0, 3):
+        full = mesh_metrics(moved, box.faces, box.vertices, box.faces, n_points=50000, seed=seed)
+        assert edge_metrics(moved, box.faces, box.vertices, box.faces, n_points=50000, seed=seed) == {
+            k: full[k] for k in keys}
+    # at every seed, a cube's edges moved by 0.03 score far worse than the
+    # cube itself (ECD over 5 times, EF1 under half)
+    for seed in (0, 1):
+        same = edge_metrics(box.vertices, box.faces, box.vertices, box.faces, seed=seed)
+        off = edge_metrics(moved, box.faces, box.vertices, box.faces, seed=seed)
+        assert off["ecd"] > 5 * same["ecd"] and off["ef1"] < same["ef1"] / 2
 
 
 def test_min_angles_and_manifold_defects():
