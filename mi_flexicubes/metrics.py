@@ -29,7 +29,9 @@ about ``sqrt(area / n_points)`` apart (3e-3 for a unit-diagonal block), see
   points' distances as it does the surface points'. ``ecd_l1`` has no
   published counterpart. Undefined (None) where the reference has no edge
   points (that code scores such a shape ECD 0 and EF1 1); EF1 = 0 where
-  only the reconstruction has none.
+  only the reconstruction has none. A reference with only a few edge
+  points (a smooth shape with a few tight fillets) makes ECD and EF1
+  sampling noise: :func:`edge_metrics` repeats them over seeds cheaply.
 * **IN>5**: percentage of A's sample points whose normal deviates by more than
   5 degrees from the normal at the nearest point of B.
 * **SA<10**: percentage of A's triangles with a smallest angle below 10 degrees.

@@ -320,6 +320,25 @@ def _spread(values, paper, lower):
     return f"{statistics.median(x):.{p}} | {lo:.{p}} to {hi:.{p}} | {ok}/{len(values)}"
 
 
+def near_wide_creases(v, f, rv, rf, seed, radius=0.008, tau=0.005):
+    """Share of the edge points of ``(v, f)`` (sampled as
+    :func:`mi_flexicubes.metrics.edge_metrics` samples it at ``seed``) within
+    ``tau`` of the reference's points on creases found with the wider
+    ``radius``: turns of the normal by more than 78.5 degrees within
+    ``radius`` rather than within 0.004 (None where either has none)."""
+    from scipy.spatial import cKDTree
+
+    from mi_flexicubes.metrics import edge_points, normalization, sample_surface
+
+    c, s = normalization(rv)
+    pa, na = sample_surface((v - c) * s, f, 100_000, seed)
+    pb, nb = sample_surface((rv - c) * s, rf, 100_000, seed + 1)
+    ea, eb = edge_points(pa, na), edge_points(pb, nb, radius)
+    if not ea.sum() or not eb.sum():
+        return None
+    return float(np.mean(cKDTree(pb[eb]).query(pa[ea])[0] < tau))
+
+
 def edge_seeds(a, write_section):
     """ECD and EF1 of each reference against itself, of the exact SDF on the
     64^3 grid and of the finished runs in ``a.runs``, over ``a.edge_seeds``
@@ -347,10 +366,12 @@ def edge_seeds(a, write_section):
             ms = [edge_metrics(v, f, rv, rf, seed=k) for k in range(a.edge_seeds)]
             counts = (statistics.median(m["edge_points_reconstruction"] for m in ms),
                       statistics.median(m["edge_points_reference"] for m in ms))
-            print(name, label, json.dumps(ms), flush=True)
+            wide = [x for x in (near_wide_creases(v, f, rv, rf, k) for k in range(a.edge_seeds)) if x is not None]
+            print(name, label, json.dumps(ms), wide, flush=True)
             rows.append(f"| {name} | {label} | {counts[0]:g} / {counts[1]:g} | "
                         f"{_spread([m['ecd'] for m in ms], PAPER['ecd'], True)} | "
-                        f"{_spread([m['ef1'] for m in ms], PAPER['ef1'], False)} |")
+                        f"{_spread([m['ef1'] for m in ms], PAPER['ef1'], False)} | "
+                        f"{f'{100 * statistics.median(wide):.0f}' if wide else '-'} |")
     extra = _non_default(a.image_size, a.depth_loss, a.w_dev)
     section = "fit-edge-seeds" + ("" if a.views == 8 else f"-{a.views}-views") + "".join(s for s, _ in extra)
     title = ("## ECD and EF1 across sampling seeds" + ("" if a.views == 8 else f", {a.views} views")
@@ -358,22 +379,26 @@ def edge_seeds(a, write_section):
     write_section(section, "\n".join([
         title,
         "",
-        f"Written by `scripts/bench_fit.py --edge-seeds {a.edge_seeds}` ({time.strftime('%Y-%m-%d')}), on the "
-        f"finished runs of the quality section with the same options ({a.views} views, {a.batch} per iteration, "
-        f"{a.image_size}^2, depth term `{a.depth_loss}`"
-        + ("" if a.w_dev is None else f", L_dev weight {a.w_dev:g}") + "). Each mesh is scored against the "
+        f"Written by `scripts/bench_fit.py --edge-seeds {a.edge_seeds}` ({time.strftime('%Y-%m-%d')}), on "
+        f"finished runs made with the options of the quality section of the same name ({a.views} views, "
+        f"{a.batch} per iteration, {a.image_size}^2, depth term `{a.depth_loss}`"
+        + ("" if a.w_dev is None else f", L_dev weight {a.w_dev:g}") + "; they may be other runs than that "
+        "section's: runs differ through the order of atomic floating-point sums). Each mesh is scored against the "
         "reference with `mi_flexicubes.metrics.edge_metrics` at seeds 0 to "
-        f"{a.edge_seeds - 1} (seed k samples the scored mesh, seed k + 1 the reference; seed 0 is the quality "
-        "tables' value): the median, the range, and at how many seeds the paper's value (ECD "
+        f"{a.edge_seeds - 1} (seed k samples the scored mesh, seed k + 1 the reference; the quality tables "
+        "use seed 0): the median, the range, and at how many seeds the paper's value (ECD "
         f"{PAPER['ecd']:.3g}, EF1 {PAPER['ef1']:.2f}) is met. `the reference itself` is a perfect "
         "reconstruction; `exact SDF on the 64^3 grid` is FlexiCubes with its default weights on the "
         "reference's signed distance at the grid's vertices (no fitting). `edge points`: medians, the scored "
-        "mesh's / the reference's. Where the reference has only a few edge points, the perfect reconstruction's "
-        "ECD and EF1 swing with the sampling, and a table's one seed says little.",
+        "mesh's / the reference's. `on wide creases %`: the median share of the scored mesh's edge points "
+        "within 0.005 of the reference's points on creases found with twice the radius (normals more than "
+        "78.5 degrees apart within 0.008 instead of 0.004; `near_wide_creases`). Where the reference has only a "
+        "few edge points, the perfect reconstruction's ECD and EF1 swing with the sampling, and a table's one "
+        "seed says little.",
         "",
         "| mesh | scored | edge points | ECD median | ECD range | seeds ECD <= paper | EF1 median | EF1 range | "
-        "seeds EF1 >= paper |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "seeds EF1 >= paper | on wide creases % |",
+        "|---|---|---|---|---|---|---|---|---|---|",
         *rows,
     ]))
 
