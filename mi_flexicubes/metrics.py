@@ -218,7 +218,7 @@ def mesh_metrics(v, f, v_ref, f_ref, n_points: int = 100_000, tau: float = 0.003
     the factor applied to both meshes."""
     from scipy.spatial import cKDTree
 
-    pa, na, pb, nb, scale = _normalized_samples(v, f, v_ref, f_ref, n_points, normalize, seed)
+    pa, na, pb, nb, scale = normalized_samples(v, f, v_ref, f_ref, n_points, normalize, seed)
     v = np.asarray(v, np.float64)
     da, ja = cKDTree(pb).query(pa)
     db, _ = cKDTree(pa).query(pb)
@@ -261,13 +261,16 @@ def edge_metrics(v, f, v_ref, f_ref, n_points: int = 100_000, tau_edge: float = 
     reconstruction's ECD/EF1 from sampling noise where a reference has only
     a few edge points (``docs/benchmarks.md``, "ECD and EF1 across sampling
     seeds")."""
-    pa, na, pb, nb, _ = _normalized_samples(v, f, v_ref, f_ref, n_points, normalize, seed)
+    pa, na, pb, nb, _ = normalized_samples(v, f, v_ref, f_ref, n_points, normalize, seed)
     return _edge_scores(pa, na, pb, nb, tau_edge, edge_radius, edge_cos)
 
 
-def _normalized_samples(v, f, v_ref, f_ref, n_points, normalize, seed):
-    """``(pa, na, pb, nb, scale)``: samples of A (seed ``seed``) and B (seed
-    ``seed + 1``) in the frame chosen by ``normalize``."""
+def normalized_samples(v, f, v_ref, f_ref, n_points: int = 100_000, normalize: str | None = "diagonal",
+                       seed: int = 0):
+    """``(pa, na, pb, nb, scale)``: the samples the metrics measure, points
+    ``pa`` (n_points, 3) with unit normals ``na`` on A (seed ``seed``) and
+    ``pb``, ``nb`` on B (seed ``seed + 1``), in the frame chosen by
+    ``normalize`` (scaled by ``scale``)."""
     if normalize not in ("diagonal", None):
         raise ValueError(f"normalize: expected 'diagonal' or None, got {normalize!r}")
     v = np.asarray(v, np.float64)

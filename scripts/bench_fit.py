@@ -294,17 +294,22 @@ def calibration(names, write_section):
 
 def exact_sdf_mesh(v, f, res=64):
     """``(vertices, faces)``: FlexiCubes with its default weights (Dual
-    Marching Cubes) on the reference's signed distance at the vertices of a
-    ``res``^3 grid over [-1, 1]^3; what a ``res``^3 grid holds of the
+    Marching Cubes) on the reference's exact signed distance at the vertices
+    of a ``res``^3 grid over [-1, 1]^3; what a ``res``^3 grid holds of the
     reference without any fitting."""
-    import mi_flexicubes as mf
-    from mi_flexicubes.mesh_sdf import signed_distance
-
-    fc = mf.FlexiCubes(res)
-    pts = np.stack([c.numpy() for c in fc.grid_vertices], axis=1)
     import mitsuba as mi
 
-    tm = fc.extract(mi.Float(signed_distance(v, f, pts).astype(np.float32))).to_trimesh()
+    import mi_flexicubes as mf
+    from mi_flexicubes.closest_point import point_mesh_distance
+    from mi_flexicubes.mesh_sdf import inside
+
+    fc = mf.FlexiCubes(res)
+    pts = fc.grid_vertices
+    dist = point_mesh_distance(mi.Point3f(*(mi.Float(np.asarray(v[:, i], np.float32)) for i in range(3))),
+                               mi.Vector3u(*(mi.UInt32(np.asarray(f[:, i], np.uint32)) for i in range(3))),
+                               pts).numpy()
+    sign = np.where(inside(v, f, np.stack([c.numpy() for c in pts], axis=1)), -1.0, 1.0)
+    tm = fc.extract(mi.Float((sign * dist).astype(np.float32))).to_trimesh()
     return np.asarray(tm.vertices), np.asarray(tm.faces)
 
 
@@ -321,18 +326,16 @@ def _spread(values, paper, lower):
 
 
 def near_wide_creases(v, f, rv, rf, seed, radius=0.008, tau=0.005):
-    """Share of the edge points of ``(v, f)`` (sampled as
-    :func:`mi_flexicubes.metrics.edge_metrics` samples it at ``seed``) within
+    """Share of the edge points of ``(v, f)`` (from the samples
+    :func:`mi_flexicubes.metrics.edge_metrics` takes at ``seed``) within
     ``tau`` of the reference's points on creases found with the wider
     ``radius``: turns of the normal by more than 78.5 degrees within
     ``radius`` rather than within 0.004 (None where either has none)."""
     from scipy.spatial import cKDTree
 
-    from mi_flexicubes.metrics import edge_points, normalization, sample_surface
+    from mi_flexicubes.metrics import edge_points, normalized_samples
 
-    c, s = normalization(rv)
-    pa, na = sample_surface((v - c) * s, f, 100_000, seed)
-    pb, nb = sample_surface((rv - c) * s, rf, 100_000, seed + 1)
+    pa, na, pb, nb, _ = normalized_samples(v, f, rv, rf, seed=seed)
     ea, eb = edge_points(pa, na), edge_points(pb, nb, radius)
     if not ea.sum() or not eb.sum():
         return None
