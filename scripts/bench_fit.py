@@ -283,7 +283,9 @@ def calibration(names, write_section):
         "(100k points each): what the metrics report for a perfect reconstruction. " + METRICS_TEXT + " The "
         "frame matters: `F1, side 1` is F1 with the longest side scaled to 1 instead (Neural Marching Cubes' own "
         "unit cube), and the last two columns CD and F1 in the fit's frame (longest side 1.8, "
-        "`normalize=None`), where F1 at 0.003 is bounded by the sampling density far below 1.",
+        "`normalize=None`), where F1 at 0.003 is bounded by the sampling density far below 1. With as few "
+        "reference edge points as koala's and spot's, ECD and EF1 change with the seed: the sections "
+        "\"ECD and EF1 across sampling seeds\" repeat them over ten.",
         "",
         "| mesh | reference edge points | CD | F1 | ECD | ECD L1 | EF1 | IN>5 % | SA<10 % | self-intersecting "
         "edges | F1, side 1 | CD, side 1.8 | F1, side 1.8 |",
