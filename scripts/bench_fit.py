@@ -6,7 +6,7 @@
    (forward) and backward (render adjoints, the extraction's backward and
    Adam), median of several iterations after warm-up.
 2. Reconstruction quality (metrics of mi_flexicubes.metrics) after
-   ``--iters`` iterations at 64^3 on the meshes of ../shared/meshes (where
+   ``--iters`` iterations at 64^3 (``--res``) on the meshes of ../shared/meshes (where
    that folder exists; the bundled spot.obj otherwise), with and without the
    SDF loss, beside the paper's Table 2 FlexiCubes row at 64^3.
 
@@ -28,7 +28,7 @@ and the same options counts);
 ``--calibration`` measures each reference against itself;
 ``--edge-seeds N --runs DIR`` (same mesh and SDF options) fits nothing and
 scores ECD/EF1 over N samplings: those runs, each reference against itself
-and its exact SDF on the 64^3 grid.
+and its exact SDF on the grid.
 """
 
 from __future__ import annotations
@@ -142,17 +142,21 @@ def timing(size, iters=6):
 
 #: the quality runs' image size unless --image-size says otherwise (the fit's
 #: default); run folders and the docs section name any other size
+QUALITY_RES = 64
 QUALITY_SIZE = 128
 #: the depth term of the quality runs unless --depth-loss says otherwise;
 #: run folders and the docs section name the other one
 QUALITY_DEPTH = "norm"
 
 
-def _non_default(size, depth_loss, w_dev=None):
+def _non_default(size, depth_loss, w_dev=None, res=QUALITY_RES):
     """``(suffix, title words)`` of each quality setting that differs from its
     default (``w_dev`` None: the fit's default): the suffix goes on run
-    folders and the docs section's name, the words on its title."""
+    folders and the docs section's name, the words on its title (the grid's
+    resolution is in the title's own words)."""
     out = []
+    if res != QUALITY_RES:
+        out.append((f"-res{res}", ""))
     if size != QUALITY_SIZE:
         out.append((f"-{size}px", f", {size}^2 images"))
     if depth_loss != QUALITY_DEPTH:
@@ -162,8 +166,8 @@ def _non_default(size, depth_loss, w_dev=None):
     return out
 
 
-def run_name(name, w_sdf, views, size=QUALITY_SIZE, depth_loss=QUALITY_DEPTH, w_dev=None):
-    return f"{name}-sdf{int(w_sdf)}-{views}v" + "".join(s for s, _ in _non_default(size, depth_loss, w_dev))
+def run_name(name, w_sdf, views, size=QUALITY_SIZE, depth_loss=QUALITY_DEPTH, w_dev=None, res=QUALITY_RES):
+    return f"{name}-sdf{int(w_sdf)}-{views}v" + "".join(s for s, _ in _non_default(size, depth_loss, w_dev, res))
 
 
 def quality(mesh, cfg, run_dir=None):
@@ -180,12 +184,12 @@ def quality(mesh, cfg, run_dir=None):
     return rep
 
 
-def quality_config(iters, w_sdf, views, batch, size, depth_loss, w_dev=None):
+def quality_config(iters, w_sdf, views, batch, size, depth_loss, w_dev=None, res=QUALITY_RES):
     """The FitConfig of one quality run (``w_dev`` None: the default)."""
     from mi_flexicubes.fit import FitConfig
 
     extra = {} if w_dev is None else dict(w_dev=w_dev)
-    return FitConfig(res=64, iters=iters, views=views, batch=batch, image_size=size, w_sdf=w_sdf,
+    return FitConfig(res=res, iters=iters, views=views, batch=batch, image_size=size, w_sdf=w_sdf,
                      depth_loss=depth_loss, **extra)
 
 
@@ -346,7 +350,7 @@ def near_wide_creases(v, f, rv, rf, seed, radius=0.008, tau=0.005):
 
 def edge_seeds(a, write_section):
     """ECD and EF1 of each reference against itself, of the exact SDF on the
-    64^3 grid and of the finished runs in ``a.runs``, over ``a.edge_seeds``
+    grid and of the finished runs in ``a.runs``, over ``a.edge_seeds``
     samplings."""
     import trimesh
 
@@ -357,12 +361,13 @@ def edge_seeds(a, write_section):
     for name in _mesh_list(a.meshes):
         path = mesh_path(name)
         rv, rf, scale, center = load_reference_mesh(path)
-        scored = [("the reference itself", rv, rf), ("exact SDF on the 64^3 grid, default weights",
-                                                     *exact_sdf_mesh(rv, rf))]
+        scored = [("the reference itself", rv, rf), (f"exact SDF on the {a.res}^3 grid, default weights",
+                                                     *exact_sdf_mesh(rv, rf, a.res))]
         both = a.sdf_loss is None or name in a.sdf_loss
         for w_sdf in ([0.0, a.w_sdf] if both else [a.w_sdf] if a.sdf == "on" else [0.0]):
-            run_dir = os.path.join(a.runs, run_name(name, w_sdf, a.views, a.image_size, a.depth_loss, a.w_dev))
-            cfg = quality_config(a.iters, w_sdf, a.views, a.batch, a.image_size, a.depth_loss, a.w_dev)
+            run_dir = os.path.join(a.runs, run_name(name, w_sdf, a.views, a.image_size, a.depth_loss, a.w_dev,
+                                                    a.res))
+            cfg = quality_config(a.iters, w_sdf, a.views, a.batch, a.image_size, a.depth_loss, a.w_dev, a.res)
             checked_run(path, run_dir, cfg, "--edge-seeds")
             tm = trimesh.load(os.path.join(run_dir, "mesh.ply"), process=False)
             scored.append((f"fit, SDF loss {f'{w_sdf:g}' if w_sdf else 'off'}",
@@ -377,10 +382,10 @@ def edge_seeds(a, write_section):
                         f"{_spread([m['ecd'] for m in ms], PAPER['ecd'], True)} | "
                         f"{_spread([m['ef1'] for m in ms], PAPER['ef1'], False)} | "
                         f"{f'{100 * statistics.median(wide):.0f}' if wide else '-'} |")
-    extra = _non_default(a.image_size, a.depth_loss, a.w_dev)
+    extra = _non_default(a.image_size, a.depth_loss, a.w_dev, a.res)
     section = "fit-edge-seeds" + ("" if a.views == 8 else f"-{a.views}-views") + "".join(s for s, _ in extra)
-    title = ("## ECD and EF1 across sampling seeds" + ("" if a.views == 8 else f", {a.views} views")
-             + "".join(t for _, t in extra))
+    title = ("## ECD and EF1 across sampling seeds" + ("" if a.res == QUALITY_RES else f", {a.res}^3 grid")
+             + ("" if a.views == 8 else f", {a.views} views") + "".join(t for _, t in extra))
     write_section(section, "\n".join([
         title,
         "",
@@ -393,7 +398,7 @@ def edge_seeds(a, write_section):
         f"{a.edge_seeds - 1} (seed k samples the scored mesh, seed k + 1 the reference; the quality tables "
         "use seed 0): the median, the range, and at how many seeds the paper's value (ECD "
         f"{PAPER['ecd']:.3g}, EF1 {PAPER['ef1']:.2f}) is met. `the reference itself` is a perfect "
-        "reconstruction; `exact SDF on the 64^3 grid` is FlexiCubes with its default weights on the "
+        f"reconstruction; `exact SDF on the {a.res}^3 grid` is FlexiCubes with its default weights on the "
         "reference's signed distance at the grid's vertices (no fitting). `edge points`: medians, the scored "
         "mesh's / the reference's. `on wide creases %`: the median share of the scored mesh's edge points "
         "within 0.005 of the reference's points on creases found with twice the radius (normals more than "
@@ -411,6 +416,8 @@ def edge_seeds(a, write_section):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--iters", type=int, default=1000)
+    ap.add_argument("--res", type=int, default=QUALITY_RES,
+                    help=f"grid resolution of the quality runs (default {QUALITY_RES}, the paper's table)")
     ap.add_argument("--meshes", nargs="*", default=None)
     ap.add_argument("--skip-timing", action="store_true")
     ap.add_argument("--skip-quality", action="store_true")
@@ -440,6 +447,8 @@ def main():
     ap.add_argument("--calibration", action="store_true",
                     help="only measure each reference against itself (the metrics' sampling floor)")
     a = ap.parse_args()
+    if a.res < 2:
+        ap.error(f"--res: expected a grid resolution of at least 2, got {a.res}")
     if a.image_size < 16:
         ap.error(f"--image-size: expected at least 16 pixels, got {a.image_size}")
     if not a.w_sdf > 0:
@@ -510,9 +519,10 @@ def main():
         path = mesh_path(name)
         both = a.sdf_loss is None or name in a.sdf_loss
         for w_sdf in ([0.0, a.w_sdf] if both else [a.w_sdf] if a.sdf == "on" else [0.0]):
-            run_dir = (os.path.join(a.runs, run_name(name, w_sdf, a.views, a.image_size, a.depth_loss, a.w_dev))
+            run_dir = (os.path.join(a.runs, run_name(name, w_sdf, a.views, a.image_size, a.depth_loss, a.w_dev,
+                                                     a.res))
                        if a.runs else None)
-            cfg = quality_config(a.iters, w_sdf, a.views, a.batch, a.image_size, a.depth_loss, a.w_dev)
+            cfg = quality_config(a.iters, w_sdf, a.views, a.batch, a.image_size, a.depth_loss, a.w_dev, a.res)
             r = rescore(path, run_dir, cfg) if a.rescore else quality(path, cfg, run_dir)
             m = r["metrics"]
             results[(name, w_sdf)] = m
@@ -532,9 +542,9 @@ def main():
         summary.append(f"- {names[k]} (paper {paper:.3g}): {', '.join(ok) if ok else 'none'}")
     from mi_flexicubes.fit import FitConfig
 
-    extra = _non_default(a.image_size, a.depth_loss, a.w_dev)
+    extra = _non_default(a.image_size, a.depth_loss, a.w_dev, a.res)
     section = "fit-quality" + ("" if a.views == 8 else f"-{a.views}-views") + "".join(s for s, _ in extra)
-    title = "## Reconstruction quality at 64^3" + ("" if a.views == 8 else f", {a.views} views") + "".join(
+    title = f"## Reconstruction quality at {a.res}^3" + ("" if a.views == 8 else f", {a.views} views") + "".join(
         t for _, t in extra)
     when = ("metrics measured again by `--rescore` on the meshes of runs with this script's options, "
             "checked against each run's recorded ones" if a.rescore
