@@ -197,16 +197,40 @@ def rescore(mesh, run_dir, cfg):
     """The report of a finished run in ``run_dir`` with its metrics measured
     again (current mi_flexicubes.metrics) on its mesh.ply. The run's recorded
     options must be ``cfg`` (a FitConfig), wherever the run was made."""
-    import trimesh
-
     from mi_flexicubes.fit import load_reference_mesh
     from mi_flexicubes.metrics import mesh_metrics
 
     rep = checked_run(mesh, run_dir, cfg, "--rescore")
     rv, rf, scale, center = load_reference_mesh(mesh)
-    tm = trimesh.load(os.path.join(run_dir, "mesh.ply"), process=False)
-    rep["metrics"] = mesh_metrics((np.asarray(tm.vertices) - center) * scale, np.asarray(tm.faces), rv, rf)
+    rep["metrics"] = mesh_metrics(*run_mesh(run_dir, scale, center), rv, rf)
     return rep
+
+
+def run_mesh(run_dir, scale, center):
+    """``(vertices, faces)`` of the run's ``mesh.ply``, mapped into the fit's
+    frame by the reference's ``x_norm = (x - center) * scale``."""
+    import trimesh
+
+    tm = trimesh.load(os.path.join(run_dir, "mesh.ply"), process=False)
+    return (np.asarray(tm.vertices) - center) * scale, np.asarray(tm.faces)
+
+
+def quality_runs(a, name):
+    """``(w_sdf, run_dir, cfg)`` of each quality run of mesh ``name`` that
+    the options ``a`` ask for (``run_dir`` None without ``--runs``)."""
+    both = a.sdf_loss is None or name in a.sdf_loss
+    for w_sdf in ([0.0, a.w_sdf] if both else [a.w_sdf] if a.sdf == "on" else [0.0]):
+        run_dir = (os.path.join(a.runs, run_name(name, w_sdf, a.views, a.image_size, a.depth_loss, a.w_dev, a.res))
+                   if a.runs else None)
+        yield w_sdf, run_dir, quality_config(a.iters, w_sdf, a.views, a.batch, a.image_size, a.depth_loss,
+                                             a.w_dev, a.res)
+
+
+def section_name(prefix, a):
+    """The docs section of ``prefix`` for the options ``a``: the number of
+    views and every other non-default setting appended."""
+    extra = _non_default(a.image_size, a.depth_loss, a.w_dev, a.res)
+    return prefix + ("" if a.views == 8 else f"-{a.views}-views") + "".join(s for s, _ in extra)
 
 
 def checked_run(mesh, run_dir, cfg, option):
@@ -352,8 +376,6 @@ def edge_seeds(a, write_section):
     """ECD and EF1 of each reference against itself, of the exact SDF on the
     grid and of the finished runs in ``a.runs``, over ``a.edge_seeds``
     samplings."""
-    import trimesh
-
     from mi_flexicubes.fit import load_reference_mesh
     from mi_flexicubes.metrics import edge_metrics
 
@@ -363,15 +385,9 @@ def edge_seeds(a, write_section):
         rv, rf, scale, center = load_reference_mesh(path)
         scored = [("the reference itself", rv, rf), (f"exact SDF on the {a.res}^3 grid, default weights",
                                                      *exact_sdf_mesh(rv, rf, a.res))]
-        both = a.sdf_loss is None or name in a.sdf_loss
-        for w_sdf in ([0.0, a.w_sdf] if both else [a.w_sdf] if a.sdf == "on" else [0.0]):
-            run_dir = os.path.join(a.runs, run_name(name, w_sdf, a.views, a.image_size, a.depth_loss, a.w_dev,
-                                                    a.res))
-            cfg = quality_config(a.iters, w_sdf, a.views, a.batch, a.image_size, a.depth_loss, a.w_dev, a.res)
+        for w_sdf, run_dir, cfg in quality_runs(a, name):
             checked_run(path, run_dir, cfg, "--edge-seeds")
-            tm = trimesh.load(os.path.join(run_dir, "mesh.ply"), process=False)
-            scored.append((f"fit, SDF loss {f'{w_sdf:g}' if w_sdf else 'off'}",
-                           (np.asarray(tm.vertices) - center) * scale, np.asarray(tm.faces)))
+            scored.append((f"fit, SDF loss {f'{w_sdf:g}' if w_sdf else 'off'}", *run_mesh(run_dir, scale, center)))
         for label, v, f in scored:
             ms = [edge_metrics(v, f, rv, rf, seed=k) for k in range(a.edge_seeds)]
             counts = (statistics.median(m["edge_points_reconstruction"] for m in ms),
@@ -383,7 +399,7 @@ def edge_seeds(a, write_section):
                         f"{_spread([m['ef1'] for m in ms], PAPER['ef1'], False)} | "
                         f"{f'{100 * statistics.median(wide):.0f}' if wide else '-'} |")
     extra = _non_default(a.image_size, a.depth_loss, a.w_dev, a.res)
-    section = "fit-edge-seeds" + ("" if a.views == 8 else f"-{a.views}-views") + "".join(s for s, _ in extra)
+    section = section_name("fit-edge-seeds", a)
     title = ("## ECD and EF1 across sampling seeds" + ("" if a.res == QUALITY_RES else f", {a.res}^3 grid")
              + ("" if a.views == 8 else f", {a.views} views") + "".join(t for _, t in extra))
     write_section(section, "\n".join([
@@ -517,12 +533,7 @@ def main():
     results = {}
     for name in meshes:
         path = mesh_path(name)
-        both = a.sdf_loss is None or name in a.sdf_loss
-        for w_sdf in ([0.0, a.w_sdf] if both else [a.w_sdf] if a.sdf == "on" else [0.0]):
-            run_dir = (os.path.join(a.runs, run_name(name, w_sdf, a.views, a.image_size, a.depth_loss, a.w_dev,
-                                                     a.res))
-                       if a.runs else None)
-            cfg = quality_config(a.iters, w_sdf, a.views, a.batch, a.image_size, a.depth_loss, a.w_dev, a.res)
+        for w_sdf, run_dir, cfg in quality_runs(a, name):
             r = rescore(path, run_dir, cfg) if a.rescore else quality(path, cfg, run_dir)
             m = r["metrics"]
             results[(name, w_sdf)] = m
@@ -543,7 +554,7 @@ def main():
     from mi_flexicubes.fit import FitConfig
 
     extra = _non_default(a.image_size, a.depth_loss, a.w_dev, a.res)
-    section = "fit-quality" + ("" if a.views == 8 else f"-{a.views}-views") + "".join(s for s, _ in extra)
+    section = section_name("fit-quality", a)
     title = f"## Reconstruction quality at {a.res}^3" + ("" if a.views == 8 else f", {a.views} views") + "".join(
         t for _, t in extra)
     when = ("metrics measured again by `--rescore` on the meshes of runs with this script's options, "
