@@ -28,7 +28,9 @@ and the same options counts);
 ``--calibration`` measures each reference against itself;
 ``--edge-seeds N --runs DIR`` (same mesh and SDF options) fits nothing and
 scores ECD/EF1 over N samplings: those runs, each reference against itself
-and its exact SDF on the grid.
+and its exact SDF on the grid;
+``--edge-sites N --runs DIR`` (same options) fits nothing and lists where
+those runs' and the references' edge points lie, pooled over N samplings.
 """
 
 from __future__ import annotations
@@ -429,6 +431,120 @@ def edge_seeds(a, write_section):
     ]))
 
 
+def largest_turn(points, normals, at, radius=0.004, near=0.01):
+    """The largest angle in degrees between the normals of two samples
+    (``points`` (N, 3), unit ``normals`` (N, 3)) within ``radius`` of each
+    other, one of them within ``near`` of a point of ``at`` (M, 3): how
+    sharply the surface turns there, against the 78.5 degrees within 0.004
+    that make an edge point (0 where no sample is near)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(points)
+    idx = np.unique(np.concatenate([np.asarray(i, np.int64) for i in tree.query_ball_point(at, near)]
+                                   + [np.zeros(0, np.int64)]))
+    best = 1.0
+    for i, nb in zip(idx, tree.query_ball_point(points[idx], radius)):
+        best = min(best, float(np.min(normals[nb] @ normals[i])))
+    return float(np.degrees(np.arccos(np.clip(best, -1.0, 1.0))))
+
+
+def edge_sites(v, f, rv, rf, seeds, link=0.03, dense=400_000, tau=0.005):
+    """Where the edge points of ``(v, f)`` and of the reference ``(rv, rf)``
+    lie, pooled over the samplings of :func:`mi_flexicubes.metrics.edge_metrics`
+    at ``seeds``: the pooled points of both, in the metrics' frame, joined
+    into sites where they lie within ``link`` of each other. Returns one
+    dict per site, largest first: ``center`` (3,), ``mesh_pct`` and
+    ``reference_pct`` (shares of each one's pooled edge points), ``turn_mesh``
+    and ``turn_reference`` (:func:`largest_turn` within 0.004 at the site's
+    points, on ``dense`` samples of each surface) and ``matched_pct`` (share
+    of the mesh's points there within ``tau`` of a pooled reference edge
+    point; None where it has none there)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    from mi_flexicubes.metrics import edge_points, normalization, normalized_samples, sample_surface
+
+    ea, eb = [], []
+    for k in seeds:
+        pa, na, pb, nb, _ = normalized_samples(v, f, rv, rf, seed=k)
+        ea.append(pa[edge_points(pa, na)])
+        eb.append(pb[edge_points(pb, nb)])
+    ea, eb = np.concatenate(ea), np.concatenate(eb)
+    pts = np.concatenate([ea, eb])
+    if not len(pts):
+        return []
+    pairs = cKDTree(pts).query_pairs(link, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(pts), len(pts)))
+    _, label = connected_components(graph, directed=False)
+    center, scale = normalization(rv)
+    dense_a = sample_surface((np.asarray(v, np.float64) - center) * scale, f, dense, 0)
+    dense_b = sample_surface((np.asarray(rv, np.float64) - center) * scale, rf, dense, 1)
+    ref_tree = cKDTree(eb) if len(eb) else None
+    sites = []
+    for s in np.unique(label):
+        mine, theirs = label[:len(ea)] == s, label[len(ea):] == s
+        at = pts[label == s]
+        matched = (None if not mine.any() or ref_tree is None
+                   else 100.0 * float(np.mean(ref_tree.query(ea[mine])[0] < tau)))
+        sites.append(dict(center=at.mean(axis=0), mesh_pct=100.0 * mine.sum() / max(len(ea), 1),
+                          reference_pct=100.0 * theirs.sum() / max(len(eb), 1),
+                          turn_mesh=largest_turn(*dense_a, at), turn_reference=largest_turn(*dense_b, at),
+                          matched_pct=matched, size=int(len(at))))
+    return sorted(sites, key=lambda d: -d["size"])
+
+
+def edge_sites_section(a, write_section, min_pct=5.0):
+    """The sites of the finished runs' and the references' edge points
+    (:func:`edge_sites` over ``a.edge_sites`` seeds)."""
+    from mi_flexicubes.fit import load_reference_mesh
+
+    rows = []
+    for name in _mesh_list(a.meshes):
+        path = mesh_path(name)
+        rv, rf, scale, center = load_reference_mesh(path)
+        for w_sdf, run_dir, cfg in quality_runs(a, name):
+            checked_run(path, run_dir, cfg, "--edge-sites")
+            v, f = run_mesh(run_dir, scale, center)
+            label = f"fit, SDF loss {f'{w_sdf:g}' if w_sdf else 'off'}"
+            sites = edge_sites(v, f, rv, rf, range(a.edge_sites))
+            print(name, label, json.dumps(sites, default=lambda x: x.tolist()), flush=True)
+            big = [max(s["mesh_pct"], s["reference_pct"]) >= min_pct for s in sites]
+            shown = [s for s, b in zip(sites, big) if b]
+            rest = [s for s, b in zip(sites, big) if not b]
+            for s in shown:
+                c = ", ".join(f"{x:.2f}" for x in s["center"])
+                m = "-" if s["matched_pct"] is None else f"{s['matched_pct']:.0f}"
+                rows.append(f"| {name} | {label} | ({c}) | {s['mesh_pct']:.0f} | {s['reference_pct']:.0f} | "
+                            f"{s['turn_reference']:.0f} / {s['turn_mesh']:.0f} | {m} |")
+            if rest:
+                rows.append(f"| {name} | {label} | {len(rest)} other sites | "
+                            f"{sum(s['mesh_pct'] for s in rest):.0f} | {sum(s['reference_pct'] for s in rest):.0f}"
+                            " | - | - |")
+    extra = _non_default(a.image_size, a.depth_loss, a.w_dev, a.res)
+    title = ("## Where the edge points lie" + ("" if a.res == QUALITY_RES else f", {a.res}^3 grid")
+             + ("" if a.views == 8 else f", {a.views} views") + "".join(t for _, t in extra))
+    write_section(section_name("fit-edge-sites", a), "\n".join([
+        title,
+        "",
+        f"Written by `scripts/bench_fit.py --edge-sites {a.edge_sites}` ({time.strftime('%Y-%m-%d')}), on "
+        "the finished runs of the seeds section with the same options. The edge points of each fit and of "
+        f"the reference, pooled over the samplings of `edge_metrics` at seeds 0 to {a.edge_sites - 1}, are "
+        "joined into sites where they lie within 0.03 of each other (`edge_sites`; a 64^3 cell is about "
+        "0.013 in this frame, whose box diagonal is 1). A site is listed where it holds at least "
+        f"{min_pct:g} % of the fit's or of the reference's pooled edge points; `centre` is the mean of its "
+        "points. `turn within 0.004`: the largest angle between the normals of two points of the surface "
+        "within 0.004 of each other, near the site's points (400k samples; `largest_turn`): a point is an "
+        "edge point where that angle exceeds 78.5 degrees. `matched %`: the share of the fit's points at the "
+        "site within 0.005 (EF1's threshold) of a pooled reference edge point.",
+        "",
+        "| mesh | run | site centre | fit's edge points % | reference's edge points % | "
+        "turn within 0.004, reference / fit (degrees) | matched % |",
+        "|---|---|---|---|---|---|---|",
+        *rows,
+    ]))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--iters", type=int, default=1000)
@@ -460,6 +576,9 @@ def main():
     ap.add_argument("--edge-seeds", dest="edge_seeds", type=int, default=0, metavar="N",
                     help="no fitting: ECD and EF1 over N samplings of the finished runs in --runs (same options), "
                          "of each reference against itself and of its exact SDF on the grid")
+    ap.add_argument("--edge-sites", dest="edge_sites", type=int, default=0, metavar="N",
+                    help="no fitting: where the edge points of the finished runs in --runs (same options) and of "
+                         "the references lie, pooled over N samplings")
     ap.add_argument("--calibration", action="store_true",
                     help="only measure each reference against itself (the metrics' sampling floor)")
     a = ap.parse_args()
@@ -476,6 +595,9 @@ def main():
     if a.edge_seeds < 0 or (a.edge_seeds and not a.runs):
         ap.error(f"--edge-seeds: expected a number of seeds >= 1 and --runs DIR, got {a.edge_seeds} "
                  f"and {a.runs!r}")
+    if a.edge_sites < 0 or (a.edge_sites and not a.runs):
+        ap.error(f"--edge-sites: expected a number of seeds >= 1 and --runs DIR, got {a.edge_sites} "
+                 f"and {a.runs!r}")
     import mi_flexicubes as mf
 
     mf.select_variant("llvm_ad_rgb")
@@ -488,6 +610,9 @@ def main():
         return 0
     if a.edge_seeds:
         edge_seeds(a, write_section)
+        return 0
+    if a.edge_sites:
+        edge_sites_section(a, write_section)
         return 0
     if not a.skip_timing and not a.rescore:
         rows, plain = [], {}
