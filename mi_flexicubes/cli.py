@@ -163,7 +163,10 @@ def cmd_fit(args):
     summary = {k: report[k] for k in ("faces", "vertices", "mask_iou") if k in report}
     if report.get("metrics"):
         summary.update({k: report["metrics"][k] for k in ("cd", "f1", "ecd", "ef1", "sa_lt_10deg_pct",
-                                                           "non_manifold_edges", "non_manifold_vertices")})
+                                                           "non_manifold_edges", "non_manifold_vertices",
+                                                           "components")})
+    if "bubbles_removed" in report:
+        summary["bubbles_removed"] = report["bubbles_removed"]
     print(json.dumps(summary, indent=2))
     extra = f", {os.path.join(args.out, 'tets.msh')}" if report.get("tets") else ""
     print(f"wrote {os.path.join(args.out, 'mesh.ply')}{extra} and {os.path.join(args.out, 'metrics.json')}")
@@ -171,6 +174,8 @@ def cmd_fit(args):
 
 
 def main(argv=None):
+    from .fit import DEPTH_LOSSES, SDF_LOSSES
+
     p = argparse.ArgumentParser(prog="mi-flexicubes", description=__doc__.splitlines()[0])
     p.add_argument("--variant", default=None, help="Mitsuba variant (default: cuda_ad_rgb if available, else llvm_ad_rgb)")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -203,7 +208,7 @@ def main(argv=None):
     fp.add_argument("--init", default=None, help="sphere (default), random, or an SDF/mesh file")
     fp.add_argument("--w-sdf", dest="w_sdf", type=float, default=None,
                     help="weight of the SDF loss against a closed reference mesh (paper: 2000; default off)")
-    fp.add_argument("--sdf-loss", dest="sdf_loss", choices=["mesh", "grid"], default=None,
+    fp.add_argument("--sdf-loss", dest="sdf_loss", choices=SDF_LOSSES, default=None,
                     help="what the SDF loss measures: the interpolated grid SDF (grid, the default) or the "
                          "signed distance to the extracted mesh (mesh, as the paper's benchmark code)")
     fp.add_argument("--sdf-samples", dest="sdf_samples", type=int, default=None,
@@ -217,7 +222,7 @@ def main(argv=None):
     fp.add_argument("--lr-decay", dest="lr_decay", type=float, default=None,
                     help="learning rates times 10^(-D * iteration) (default 2e-4, the paper's code; 0: constant)")
     fp.add_argument("--no-depth", dest="depth", action="store_false", default=None)
-    fp.add_argument("--depth-loss", dest="depth_loss", choices=["l2", "norm"], default=None,
+    fp.add_argument("--depth-loss", dest="depth_loss", choices=DEPTH_LOSSES, default=None,
                     help="depth term: the per-pixel |difference| averaged over all pixels (norm, the default, as "
                          "the paper's benchmark code) or the mean squared difference on pixels covered in both (l2)")
     fp.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=None)
@@ -228,8 +233,12 @@ def main(argv=None):
                     help="share of the surface cells split at each refinement (default 0.3)")
     fp.add_argument("--tets", action="store_true", default=None,
                     help="also write OUT/tets.msh, a tetrahedral mesh of the result (Gmsh MSH 2.2)")
+    fp.add_argument("--drop-bubbles", dest="drop_bubbles", action="store_true", default=None,
+                    help="write the final outputs without bubbles (12-triangle closed surfaces around single grid "
+                         "vertices of the other sign than all six neighbours; see docs/reconstruction.md)")
     fp.add_argument("--out", required=True)
-    fp.add_argument("--resume", action="store_true", help="continue the run saved in --out")
+    fp.add_argument("--resume", action="store_true", help="continue the run saved in --out (a finished run: "
+                    "write its outputs again, with --tets and --drop-bubbles as given)")
     args = p.parse_args(argv)
     if getattr(args, "res", 1) < 1:
         p.error(f"--res: expected an integer >= 1, got {args.res}")

@@ -141,6 +141,20 @@ class FitConfig:
     #: also write DIR/tets.msh: a tetrahedral mesh of the final shape's inside
     #: (inference mode, repaired by ``untangle()``), in the reference's coordinates
     tets: bool = False
+    #: the final outputs (meshes, renders, metrics, tets) without bubbles:
+    #: single grid vertices whose six neighbours all have the other sign take
+    #: their sign (:mod:`mi_flexicubes.bubbles`; uniform grid only)
+    drop_bubbles: bool = False
+
+
+#: the accepted values of ``FitConfig.depth_loss`` and ``FitConfig.sdf_loss``
+#: (the first is the default)
+DEPTH_LOSSES = ("norm", "l2")
+SDF_LOSSES = ("grid", "mesh")
+
+#: options that act only on the outputs written at the end, not on the
+#: optimisation: a finished run resumed with other values writes them again
+OUTPUT_OPTIONS = ("tets", "drop_bubbles")
 
 
 class RunError(ValueError):
@@ -365,15 +379,18 @@ class Reconstruction:
                     raise RunError(f"{name}: expected {what}, got {x!r}")
         if cfg.w_sdf > 0 and os.path.isdir(reference):
             raise RunError("w_sdf: the SDF loss needs a reference mesh, not images")
-        if cfg.depth_loss not in ("l2", "norm"):
-            raise RunError(f"depth_loss: expected 'l2' or 'norm', got {cfg.depth_loss!r}")
-        if cfg.sdf_loss not in ("mesh", "grid"):
-            raise RunError(f"sdf_loss: expected 'mesh' or 'grid', got {cfg.sdf_loss!r}")
+        for name, accepted in (("depth_loss", DEPTH_LOSSES), ("sdf_loss", SDF_LOSSES)):
+            if getattr(cfg, name) not in accepted:
+                raise RunError(f"{name}: expected one of {', '.join(map(repr, accepted))}, "
+                               f"got {getattr(cfg, name)!r}")
         if not (isinstance(cfg.sdf_samples, int) and 2 <= cfg.sdf_samples <= 30000):
             raise RunError(f"sdf_samples: expected an integer in [2, 30000], got {cfg.sdf_samples!r}")
         if cfg.sdf_loss == "mesh" and cfg.sdf_scale != FitConfig.sdf_scale:
             raise RunError("sdf_scale: applies to the grid SDF loss (sdf_loss 'grid'); the mesh SDF loss "
                            "compares distances to the extracted mesh")
+        if cfg.drop_bubbles and cfg.refine_at:
+            raise RunError("drop_bubbles: needs the uniform grid (six axis neighbours per vertex); on the "
+                           "octree of --refine-at it is not implemented")
         if cfg.tets and cfg.refine_at:
             raise RunError("tets: tetrahedral output needs the uniform grid; on the octree of --refine-at "
                            "it is not implemented")
@@ -435,7 +452,8 @@ class Reconstruction:
     def _run_id(self):
         cfg = asdict(self.cfg)
         cfg.pop("iters")
-        cfg.pop("tets")  # an extra output at the end, not part of the optimisation
+        for k in OUTPUT_OPTIONS:
+            cfg.pop(k)
         ref = os.path.abspath(self.reference)
         ident = _sha(ref) if os.path.isfile(ref) else ref
         # through JSON, as run.json stores it (tuples become lists)
@@ -740,9 +758,20 @@ class Reconstruction:
         return self.finish()
 
     # ---- outputs
+    def _final_sdf(self):
+        """The SDF the final outputs are extracted from: the shape's, less
+        its bubbles with ``drop_bubbles``."""
+        sh = self.shape
+        if not self.cfg.drop_bubbles:
+            return sh.sdf
+        from .bubbles import remove_bubbles
+
+        return remove_bubbles(sh.fc.grid, sh.sdf)
+
     def _set_mesh(self, training: bool):
-        """Extract with the given split and rebuild the scene around it."""
-        res = self.shape.extract(training=training)
+        """Extract with the given split (inference mode from
+        :meth:`_final_sdf`) and rebuild the scene around it."""
+        res = self.shape.extract(training=training, sdf=None if training else self._final_sdf())
         self.shape.adapter.commit(self.params, "object.vertex_positions")
         return res
 
@@ -781,6 +810,10 @@ class Reconstruction:
             report["metrics"] = mesh_metrics(vn, f, rv, rf) if len(f) else None
             report["reference_closed"] = self.closed
         report["mask_iou"] = iou
+        if self.cfg.drop_bubbles:
+            from .bubbles import count_bubbles
+
+            report["bubbles_removed"] = count_bubbles(self.shape.fc.grid, self.shape.sdf)
         if self.cfg.tets:
             report["tets"] = self._write_tets()
         _atomic_json(os.path.join(self.out, "metrics.json"), report)
@@ -795,8 +828,8 @@ class Reconstruction:
 
         sh = self.shape
         with dr.suspend_grad():
-            tm = sh.fc.extract(sh.sdf, alpha=sh.alpha, beta=sh.beta, gamma=sh.gamma, deform=sh.deform,
-                               tetmesh=True, untangle=False)
+            tm = sh.fc.extract(self._final_sdf(), alpha=sh.alpha, beta=sh.beta, gamma=sh.gamma,
+                               deform=sh.deform, tetmesh=True, untangle=False)
             tu = tm.untangle()
             v, t = tu.numpy()
         write_msh(os.path.join(self.out, "tets.msh"), v / self.scale + self.center, t)

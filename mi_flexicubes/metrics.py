@@ -37,6 +37,10 @@ about ``sqrt(area / n_points)`` apart (3e-3 for a unit-diagonal block), see
 * **SA<10**: percentage of A's triangles with a smallest angle below 10 degrees.
 * non-manifold edges (in more than two triangles), non-manifold vertices
   (whose triangles form more than one fan), boundary edges.
+* components: connected components of A's triangles (sharing a vertex,
+  vertices merged by position), ``components_reference`` those of B; a fit
+  with more than its reference has pieces of its own (the bubbles of
+  :mod:`mi_flexicubes.bubbles`, floaters).
 * self-intersections: mesh edges that pierce a triangle not sharing a vertex
   with them (Mitsuba ray casts along the middle 98 % of each edge; a piercing
   hidden behind another triangle on the same ray, or within 1 % of an edge's
@@ -168,6 +172,25 @@ def manifold_defects(v, f, merge: bool = True) -> dict:
                 boundary_edges=int(np.sum(counts == 1)))
 
 
+def count_components(v, f, merge: bool = True) -> int:
+    """Connected components of the triangles ``f`` (F, 3) of ``v`` (V, 3)
+    that share a vertex (vertices merged by position first, unless
+    ``merge`` is False); unused vertices do not count."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    if merge:
+        v, f = _merge_by_position(v, f)
+    f = np.asarray(f, np.int64)
+    if len(f) == 0:
+        return 0
+    n = int(f.max()) + 1
+    rows = np.concatenate([f[:, 0], f[:, 1]])
+    cols = np.concatenate([f[:, 1], f[:, 2]])
+    _, lab = connected_components(coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n)), directed=False)
+    return int(len(np.unique(lab[f[:, 0]])))
+
+
 def self_intersections(v, f):
     """Edges that pierce a non-adjacent triangle: ``(edges (k, 2, 3),
     triangles (k, 3, 3))``, the positions of each piercing edge's ends and of
@@ -230,7 +253,9 @@ def mesh_metrics(v, f, v_ref, f_ref, n_points: int = 100_000, tau: float = 0.003
     out["in_gt_5deg_pct"] = float(100 * np.mean(cos < np.cos(np.radians(5.0))))
     out["sa_lt_10deg_pct"] = float(100 * np.mean(triangle_min_angles(v, f) < 10.0))
     out.update(manifold_defects(v, f))
-    out.update(faces=int(len(f)), self_intersecting_edges=self_intersecting_edges(v, f))
+    out.update(faces=int(len(f)), components=count_components(v, f),
+               components_reference=count_components(v_ref, f_ref),
+               self_intersecting_edges=self_intersecting_edges(v, f))
     return out
 
 

@@ -180,12 +180,14 @@ def shape_class():
                 self._uniform_tree = None  # cells() of the grid, built when asked
                 self.extract()
 
-            def extract(self, training: bool | None = None):
-                """Re-extract the surface from the current parameters and write it."""
+            def extract(self, training: bool | None = None, sdf=None):
+                """Re-extract the surface from the current parameters and write
+                it (from ``sdf`` instead of the shape's own SDF where given;
+                the shape's parameters stay as they are)."""
                 training = self.training if training is None else training
                 cells = self.fc if self.octree is None else self.octree
-                self.result = cells.extract(self.sdf, alpha=self.alpha, beta=self.beta, gamma=self.gamma,
-                                            deform=self.deform, training=training)
+                self.result = cells.extract(self.sdf if sdf is None else sdf, alpha=self.alpha, beta=self.beta,
+                                            gamma=self.gamma, deform=self.deform, training=training)
                 self.adapter.write(self.result.vertices, self.result.faces)
                 return self.result
 

@@ -241,14 +241,15 @@ def checked_run(mesh, run_dir, cfg, option):
     reference is ``mesh``; exits naming ``option`` otherwise."""
     import dataclasses
 
-    from mi_flexicubes.fit import _sha
+    from mi_flexicubes.fit import OUTPUT_OPTIONS, _sha
 
     if not os.path.isfile(os.path.join(run_dir, "mesh.ply")):
         sys.exit(f"{option}: no finished run in {run_dir} (run without {option}, same options, first)")
     with open(os.path.join(run_dir, "metrics.json")) as fh:
         rep = json.load(fh)
     want = json.loads(json.dumps(dataclasses.asdict(cfg)))  # as JSON stores it (tuples become lists)
-    want.pop("tets")  # an extra output at the end, not part of the optimisation
+    for k in OUTPUT_OPTIONS:  # extra outputs at the end, not part of the optimisation
+        want.pop(k)
     have = rep.get("config", {})
     diff = [f"{k} {have[k]!r} there, {want[k]!r} here" for k in want if k in have and have[k] != want[k]]
     # an option the run's version did not record differs, unless it cannot
@@ -563,7 +564,9 @@ def main():
     ap.add_argument("--batch", type=int, default=4, help="views rendered per iteration (default 4)")
     ap.add_argument("--image-size", dest="image_size", type=int, default=QUALITY_SIZE,
                     help=f"reference and render size of the quality runs (default {QUALITY_SIZE})")
-    ap.add_argument("--depth-loss", dest="depth_loss", choices=("l2", "norm"), default=QUALITY_DEPTH,
+    from mi_flexicubes.fit import DEPTH_LOSSES
+
+    ap.add_argument("--depth-loss", dest="depth_loss", choices=DEPTH_LOSSES, default=QUALITY_DEPTH,
                     help=f"the fit's depth term in the quality runs (default {QUALITY_DEPTH}, the fit's default "
                          "and the paper's benchmark code; see docs/reconstruction.md)")
     ap.add_argument("--w-dev", dest="w_dev", type=float, default=None,

@@ -505,3 +505,47 @@ def test_refinement_with_the_sdf_loss_and_depth(tmp_path):
         o = np.array([c & 1, (c >> 1) & 1, (c >> 2) & 1])
         want += np.prod(np.where(o == 1, u, 1 - u), axis=1) * s[tree.topology["leaf_corners"][leaf, c]]
     assert np.allclose(got, want, atol=1e-5)
+
+
+def test_drop_bubbles_writes_the_outputs_without_them(tmp_path):
+    """With ``drop_bubbles`` the final mesh, its metrics and the report lose
+    the bubble a flipped grid vertex makes; the option is not part of the
+    run's identity, so a finished run resumed with it writes its outputs
+    again."""
+    import mitsuba as mi
+    import trimesh
+
+    from mi_flexicubes.metrics import count_components
+
+    from mi_flexicubes.bubbles import count_bubbles
+
+    cfg = small(iters=4, snapshot_every=0)
+    rec = Reconstruction(SPOT, str(tmp_path / "a"), cfg)
+    base = rec.run(progress=False)
+    sdf = rec.opt["object.sdf"].numpy()
+    grid = rec.shape.fc.grid
+    own = count_bubbles(grid, mi.Float(sdf))  # bubbles the short fit made itself
+    far = int(np.argmin(np.linalg.norm(grid.vertex_positions_numpy() - [0.0, 0.0, -0.875], axis=1)))
+    assert sdf[far] > 0  # outside the shape, with its six neighbours
+    sdf[far] = -0.05
+    rec.opt["object.sdf"] = mi.Float(sdf)
+    with_bubble = rec.finish()
+    assert with_bubble["metrics"]["components"] == base["metrics"]["components"] + 1
+    assert "bubbles_removed" not in with_bubble
+    rec.cfg = FitConfig(**{**cfg.__dict__, "drop_bubbles": True})
+    without = rec.finish()
+    # each bubble's six grid edges give one quad each: 12 triangles
+    assert without["bubbles_removed"] == own + 1
+    assert without["faces"] == with_bubble["faces"] - 12 * (own + 1)
+    assert without["metrics"]["components"] <= base["metrics"]["components"]
+    assert without["metrics"]["components"] >= without["metrics"]["components_reference"]
+    mesh = trimesh.load(str(tmp_path / "a" / "mesh.ply"), process=False)
+    assert count_components(mesh.vertices, mesh.faces) == without["metrics"]["components"]
+    assert len(mesh.faces) == without["faces"]
+    # an output option: a finished run resumed with it is the same run (from
+    # its checkpoint, without the flipped vertex)
+    again = fit(SPOT, str(tmp_path / "a"), small(iters=4, snapshot_every=0, drop_bubbles=True), resume=True,
+                progress=False)
+    assert again["bubbles_removed"] == own and again["faces"] == base["faces"] - 12 * own
+    with pytest.raises(RunError, match="drop_bubbles"):
+        Reconstruction(SPOT, str(tmp_path / "b"), small(refine_at=(2,), drop_bubbles=True))
