@@ -328,20 +328,31 @@ def trilinear(fc, sdf, p: mi.Point3f):
 # -- the run --------------------------------------------------------------------
 
 class Progress:
-    """A one-line progress bar on stderr."""
+    """Progress on stderr: on a terminal a one-line bar redrawn every
+    iteration; elsewhere (a log file, a pipe) one line every twentieth of the
+    run and at its end, so logs stay short. Both give the loss, the seconds
+    per iteration and the time left."""
 
     def __init__(self, total, start=0, stream=None):
         self.total, self.start, self.t0 = total, start, time.perf_counter()
         self.stream = stream or sys.stderr
+        isatty = getattr(self.stream, "isatty", None)
+        self.tty = bool(isatty and isatty())
+        self.every = max(1, total // 20)
 
     def update(self, it, loss):
         done = it + 1
         frac = done / max(self.total, 1)
         rate = (time.perf_counter() - self.t0) / max(done - self.start, 1)
-        bar = "#" * int(30 * frac)
-        self.stream.write(f"\r[{bar:<30}] {done}/{self.total} loss {loss:.5f} ({rate:.2f} s/it)")
-        if done == self.total:
-            self.stream.write("\n")
+        left = rate * (self.total - done)
+        text = (f"{done}/{self.total} loss {loss:.5f} ({rate:.2f} s/it, "
+                f"{int(left // 60)}:{int(left % 60):02d} left)")
+        if self.tty:
+            self.stream.write(f"\r[{'#' * int(30 * frac):<30}] {text}")
+            if done == self.total:
+                self.stream.write("\n")
+        elif done % self.every == 0 or done == self.total or done == self.start + 1:
+            self.stream.write(f"[fit] {text}\n")
         self.stream.flush()
 
 
@@ -736,8 +747,8 @@ class Reconstruction:
             if it in cfg.refine_at:
                 n_split = self.refine()
                 if progress:
-                    print(f"\n[fit] iteration {it}: split {n_split} surface cells; the octree has "
-                          f"{self.shape.octree.n_leaves} leaves", file=sys.stderr, flush=True)
+                    print(("\n" if bar and bar.tty else "") + f"[fit] iteration {it}: split {n_split} surface "
+                          f"cells; the octree has {self.shape.octree.n_leaves} leaves", file=sys.stderr, flush=True)
             try:
                 loss = self.step(it)
             except RuntimeError as e:

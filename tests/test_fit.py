@@ -549,3 +549,30 @@ def test_drop_bubbles_writes_the_outputs_without_them(tmp_path):
     assert again["bubbles_removed"] == own and again["faces"] == base["faces"] - 12 * own
     with pytest.raises(RunError, match="drop_bubbles"):
         Reconstruction(SPOT, str(tmp_path / "b"), small(refine_at=(2,), drop_bubbles=True))
+
+
+def test_progress_is_a_bar_on_a_terminal_and_few_lines_in_a_log():
+    import io
+
+    from mi_flexicubes.fit import Progress
+
+    log = io.StringIO()
+    bar = Progress(200, stream=log)
+    for it in range(200):
+        bar.update(it, 1.0 / (it + 1))
+    lines = log.getvalue().splitlines()
+    # the first iteration, every twentieth of the run (the last among them)
+    assert len(lines) == 21 and "\r" not in log.getvalue()
+    assert lines[0].startswith("[fit] 1/200 loss 1.00000") and lines[-1].startswith("[fit] 200/200 loss 0.00500")
+    assert all("s/it" in ln and "left" in ln for ln in lines)
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    term = Terminal()
+    bar = Progress(10, start=5, stream=term)
+    for it in range(5, 10):
+        bar.update(it, 0.5)
+    out = term.getvalue()
+    assert out.count("\r") == 5 and out.endswith("\n") and "10/10" in out
