@@ -779,16 +779,16 @@ class Reconstruction:
 
         return remove_bubbles(sh.fc.grid, sh.sdf)
 
-    def _set_mesh(self, training: bool):
-        """Extract with the given split (inference mode from
-        :meth:`_final_sdf`) and rebuild the scene around it."""
-        res = self.shape.extract(training=training, sdf=None if training else self._final_sdf())
+    def _set_mesh(self, training: bool, sdf=None):
+        """Extract with the given split (from ``sdf`` where given, else the
+        shape's own) and rebuild the scene around it."""
+        res = self.shape.extract(training=training, sdf=sdf)
         self.shape.adapter.commit(self.params, "object.vertex_positions")
         return res
 
     def final_mesh(self):
         """The inference-mode mesh in the reference's coordinates: (V, 3), (F, 3)."""
-        v, f = self._set_mesh(training=False).numpy()
+        v, f = self._set_mesh(training=False, sdf=self._final_sdf()).numpy()
         self._set_mesh(training=True)
         return v / self.scale + self.center, f
 
@@ -798,7 +798,8 @@ class Reconstruction:
         # the shape still holds the parameters the last step started from (or,
         # for a finished run resumed, its initial ones): take the final ones
         self.params.update(self.opt)
-        v, f = self._set_mesh(training=False).numpy()  # the final mesh, also rendered below
+        final_sdf = self._final_sdf()  # one for every output below
+        v, f = self._set_mesh(training=False, sdf=final_sdf).numpy()  # the final mesh, also rendered below
         v = v / self.scale + self.center
         tm = trimesh.Trimesh(vertices=v, faces=f, process=False)
         for name in ("mesh.ply", "mesh.obj"):
@@ -826,20 +827,21 @@ class Reconstruction:
 
             report["bubbles_removed"] = count_bubbles(self.shape.fc.grid, self.shape.sdf)
         if self.cfg.tets:
-            report["tets"] = self._write_tets()
+            report["tets"] = self._write_tets(final_sdf)
         _atomic_json(os.path.join(self.out, "metrics.json"), report)
         hist = np.asarray(self.history)
         np.savetxt(os.path.join(self.out, "losses.csv"), hist, delimiter=",",
                    header=",".join(report["history_columns"]), comments="")
         return report
 
-    def _write_tets(self):
-        """DIR/tets.msh from the final parameters (inference mode, untangled)."""
+    def _write_tets(self, sdf):
+        """DIR/tets.msh from the final parameters and ``sdf`` (:meth:`_final_sdf`;
+        inference mode, untangled)."""
         from .tetmesh import write_msh
 
         sh = self.shape
         with dr.suspend_grad():
-            tm = sh.fc.extract(self._final_sdf(), alpha=sh.alpha, beta=sh.beta, gamma=sh.gamma,
+            tm = sh.fc.extract(sdf, alpha=sh.alpha, beta=sh.beta, gamma=sh.gamma,
                                deform=sh.deform, tetmesh=True, untangle=False)
             tu = tm.untangle()
             v, t = tu.numpy()

@@ -252,8 +252,9 @@ def mesh_metrics(v, f, v_ref, f_ref, n_points: int = 100_000, tau: float = 0.003
     cos = np.abs(np.einsum("ij,ij->i", na, nb[ja]))
     out["in_gt_5deg_pct"] = float(100 * np.mean(cos < np.cos(np.radians(5.0))))
     out["sa_lt_10deg_pct"] = float(100 * np.mean(triangle_min_angles(v, f) < 10.0))
-    out.update(manifold_defects(v, f))
-    out.update(faces=int(len(f)), components=count_components(v, f),
+    merged = _merge_by_position(v, f)
+    out.update(manifold_defects(*merged, merge=False))
+    out.update(faces=int(len(f)), components=count_components(*merged, merge=False),
                components_reference=count_components(v_ref, f_ref),
                self_intersecting_edges=self_intersecting_edges(v, f))
     return out

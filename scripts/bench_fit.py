@@ -235,6 +235,31 @@ def section_name(prefix, a):
     return prefix + ("" if a.views == 8 else f"-{a.views}-views") + "".join(s for s, _ in extra)
 
 
+def section_title(heading, a, grid=True):
+    """The docs section's title: ``heading`` and each non-default setting of
+    the options ``a`` (the grid, unless ``grid`` is False because the heading
+    names it)."""
+    extra = _non_default(a.image_size, a.depth_loss, a.w_dev, a.res)
+    return (heading + ("" if not grid or a.res == QUALITY_RES else f", {a.res}^3 grid")
+            + ("" if a.views == 8 else f", {a.views} views") + "".join(t for _, t in extra))
+
+
+def finished_runs(a, option):
+    """Per mesh of ``a.meshes``: ``(name, rv, rf, runs)``, the reference in the
+    fit's frame and ``(label, v, f)`` of each of its finished quality runs in
+    ``a.runs`` (checked by :func:`checked_run`, exiting naming ``option``)."""
+    from mi_flexicubes.fit import load_reference_mesh
+
+    for name in _mesh_list(a.meshes):
+        path = mesh_path(name)
+        rv, rf, scale, center = load_reference_mesh(path)
+        runs = []
+        for w_sdf, run_dir, cfg in quality_runs(a, name):
+            checked_run(path, run_dir, cfg, option)
+            runs.append((f"fit, SDF loss {f'{w_sdf:g}' if w_sdf else 'off'}", *run_mesh(run_dir, scale, center)))
+        yield name, rv, rf, runs
+
+
 def checked_run(mesh, run_dir, cfg, option):
     """The report (metrics.json) of the finished run in ``run_dir``, after
     checking that its recorded options are ``cfg`` (a FitConfig) and its
@@ -379,18 +404,12 @@ def edge_seeds(a, write_section):
     """ECD and EF1 of each reference against itself, of the exact SDF on the
     grid and of the finished runs in ``a.runs``, over ``a.edge_seeds``
     samplings."""
-    from mi_flexicubes.fit import load_reference_mesh
     from mi_flexicubes.metrics import edge_metrics
 
     rows = []
-    for name in _mesh_list(a.meshes):
-        path = mesh_path(name)
-        rv, rf, scale, center = load_reference_mesh(path)
+    for name, rv, rf, runs in finished_runs(a, "--edge-seeds"):
         scored = [("the reference itself", rv, rf), (f"exact SDF on the {a.res}^3 grid, default weights",
-                                                     *exact_sdf_mesh(rv, rf, a.res))]
-        for w_sdf, run_dir, cfg in quality_runs(a, name):
-            checked_run(path, run_dir, cfg, "--edge-seeds")
-            scored.append((f"fit, SDF loss {f'{w_sdf:g}' if w_sdf else 'off'}", *run_mesh(run_dir, scale, center)))
+                                                     *exact_sdf_mesh(rv, rf, a.res))] + runs
         for label, v, f in scored:
             ms = [edge_metrics(v, f, rv, rf, seed=k) for k in range(a.edge_seeds)]
             counts = (statistics.median(m["edge_points_reconstruction"] for m in ms),
@@ -401,12 +420,8 @@ def edge_seeds(a, write_section):
                         f"{_spread([m['ecd'] for m in ms], PAPER['ecd'], True)} | "
                         f"{_spread([m['ef1'] for m in ms], PAPER['ef1'], False)} | "
                         f"{f'{100 * statistics.median(wide):.0f}' if wide else '-'} |")
-    extra = _non_default(a.image_size, a.depth_loss, a.w_dev, a.res)
-    section = section_name("fit-edge-seeds", a)
-    title = ("## ECD and EF1 across sampling seeds" + ("" if a.res == QUALITY_RES else f", {a.res}^3 grid")
-             + ("" if a.views == 8 else f", {a.views} views") + "".join(t for _, t in extra))
-    write_section(section, "\n".join([
-        title,
+    write_section(section_name("fit-edge-seeds", a), "\n".join([
+        section_title("## ECD and EF1 across sampling seeds", a),
         "",
         f"Written by `scripts/bench_fit.py --edge-seeds {a.edge_seeds}` ({time.strftime('%Y-%m-%d')}), on "
         f"finished runs made with the options of the quality section of the same name ({a.views} views, "
@@ -464,7 +479,7 @@ def edge_sites(v, f, rv, rf, seeds, link=0.03, dense=400_000, tau=0.005):
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
-    from mi_flexicubes.metrics import edge_points, normalization, normalized_samples, sample_surface
+    from mi_flexicubes.metrics import edge_points, normalized_samples
 
     ea, eb = [], []
     for k in seeds:
@@ -478,9 +493,7 @@ def edge_sites(v, f, rv, rf, seeds, link=0.03, dense=400_000, tau=0.005):
     pairs = cKDTree(pts).query_pairs(link, output_type="ndarray")
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(pts), len(pts)))
     _, label = connected_components(graph, directed=False)
-    center, scale = normalization(rv)
-    dense_a = sample_surface((np.asarray(v, np.float64) - center) * scale, f, dense, 0)
-    dense_b = sample_surface((np.asarray(rv, np.float64) - center) * scale, rf, dense, 1)
+    pa, na, pb, nb, _ = normalized_samples(v, f, rv, rf, n_points=dense, seed=0)
     ref_tree = cKDTree(eb) if len(eb) else None
     sites = []
     for s in np.unique(label):
@@ -490,7 +503,7 @@ def edge_sites(v, f, rv, rf, seeds, link=0.03, dense=400_000, tau=0.005):
                    else 100.0 * float(np.mean(ref_tree.query(ea[mine])[0] < tau)))
         sites.append(dict(center=at.mean(axis=0), mesh_pct=100.0 * mine.sum() / max(len(ea), 1),
                           reference_pct=100.0 * theirs.sum() / max(len(eb), 1),
-                          turn_mesh=largest_turn(*dense_a, at), turn_reference=largest_turn(*dense_b, at),
+                          turn_mesh=largest_turn(pa, na, at), turn_reference=largest_turn(pb, nb, at),
                           matched_pct=matched, size=int(len(at))))
     return sorted(sites, key=lambda d: -d["size"])
 
@@ -498,16 +511,9 @@ def edge_sites(v, f, rv, rf, seeds, link=0.03, dense=400_000, tau=0.005):
 def edge_sites_section(a, write_section, min_pct=5.0):
     """The sites of the finished runs' and the references' edge points
     (:func:`edge_sites` over ``a.edge_sites`` seeds)."""
-    from mi_flexicubes.fit import load_reference_mesh
-
     rows = []
-    for name in _mesh_list(a.meshes):
-        path = mesh_path(name)
-        rv, rf, scale, center = load_reference_mesh(path)
-        for w_sdf, run_dir, cfg in quality_runs(a, name):
-            checked_run(path, run_dir, cfg, "--edge-sites")
-            v, f = run_mesh(run_dir, scale, center)
-            label = f"fit, SDF loss {f'{w_sdf:g}' if w_sdf else 'off'}"
+    for name, rv, rf, runs in finished_runs(a, "--edge-sites"):
+        for label, v, f in runs:
             sites = edge_sites(v, f, rv, rf, range(a.edge_sites))
             print(name, label, json.dumps(sites, default=lambda x: x.tolist()), flush=True)
             big = [max(s["mesh_pct"], s["reference_pct"]) >= min_pct for s in sites]
@@ -522,11 +528,8 @@ def edge_sites_section(a, write_section, min_pct=5.0):
                 rows.append(f"| {name} | {label} | {len(rest)} other sites | "
                             f"{sum(s['mesh_pct'] for s in rest):.0f} | {sum(s['reference_pct'] for s in rest):.0f}"
                             " | - | - |")
-    extra = _non_default(a.image_size, a.depth_loss, a.w_dev, a.res)
-    title = ("## Where the edge points lie" + ("" if a.res == QUALITY_RES else f", {a.res}^3 grid")
-             + ("" if a.views == 8 else f", {a.views} views") + "".join(t for _, t in extra))
     write_section(section_name("fit-edge-sites", a), "\n".join([
-        title,
+        section_title("## Where the edge points lie", a),
         "",
         f"Written by `scripts/bench_fit.py --edge-sites {a.edge_sites}` ({time.strftime('%Y-%m-%d')}), on "
         "the finished runs of the seeds section with the same options. The edge points of each fit and of "
@@ -595,12 +598,11 @@ def main():
         ap.error(f"--w-dev: expected a weight >= 0, got {a.w_dev}")
     if a.rescore and not a.runs:
         ap.error("--rescore needs --runs DIR (the folder of the finished runs)")
-    if a.edge_seeds < 0 or (a.edge_seeds and not a.runs):
-        ap.error(f"--edge-seeds: expected a number of seeds >= 1 and --runs DIR, got {a.edge_seeds} "
-                 f"and {a.runs!r}")
-    if a.edge_sites < 0 or (a.edge_sites and not a.runs):
-        ap.error(f"--edge-sites: expected a number of seeds >= 1 and --runs DIR, got {a.edge_sites} "
-                 f"and {a.runs!r}")
+    for option in ("edge_seeds", "edge_sites"):
+        n = getattr(a, option)
+        if n < 0 or (n and not a.runs):
+            ap.error(f"--{option.replace('_', '-')}: expected a number of seeds >= 1 and --runs DIR, got {n} "
+                     f"and {a.runs!r}")
     import mi_flexicubes as mf
 
     mf.select_variant("llvm_ad_rgb")
@@ -681,10 +683,8 @@ def main():
         summary.append(f"- {names[k]} (paper {paper:.3g}): {', '.join(ok) if ok else 'none'}")
     from mi_flexicubes.fit import FitConfig
 
-    extra = _non_default(a.image_size, a.depth_loss, a.w_dev, a.res)
     section = section_name("fit-quality", a)
-    title = f"## Reconstruction quality at {a.res}^3" + ("" if a.views == 8 else f", {a.views} views") + "".join(
-        t for _, t in extra)
+    title = section_title(f"## Reconstruction quality at {a.res}^3", a, grid=False)
     when = ("metrics measured again by `--rescore` on the meshes of runs with this script's options, "
             "checked against each run's recorded ones" if a.rescore
             else "runs")

@@ -515,9 +515,8 @@ def test_drop_bubbles_writes_the_outputs_without_them(tmp_path):
     import mitsuba as mi
     import trimesh
 
-    from mi_flexicubes.metrics import count_components
-
     from mi_flexicubes.bubbles import count_bubbles
+    from mi_flexicubes.metrics import count_components
 
     cfg = small(iters=4, snapshot_every=0)
     rec = Reconstruction(SPOT, str(tmp_path / "a"), cfg)
