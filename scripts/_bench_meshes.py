@@ -1,11 +1,13 @@
 """Where the benchmarks find their meshes: ../shared/meshes (where that folder
-exists), else the bundled tests/data/meshes."""
+exists), else the package's own data (mi_flexicubes/resources: spot.obj)."""
 
 import os
 
+from mi_flexicubes import resources
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SHARED = os.path.join(os.path.dirname(ROOT), "shared", "meshes")
-BUNDLED = os.path.join(ROOT, "tests", "data", "meshes")
+BUNDLED = os.path.dirname(resources.demo_mesh())
 
 
 def mesh_path(name: str) -> str:

@@ -30,6 +30,8 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _bench_meshes import BUNDLED, SHARED, mesh_path  # noqa: E402
 
+from mi_flexicubes import resources  # noqa: E402
+
 
 def _timed(fn, repeats=3):
     import drjit as dr
@@ -116,7 +118,7 @@ def fit_rows(iters):
     from mi_flexicubes.fit import FitConfig, fit
 
     out = []
-    path = os.path.join(BUNDLED, "spot.obj")
+    path = resources.demo_mesh()
     for label, res, refine in (("uniform 32^3", 32, ()), ("32^3, refined at iteration "
                                                            f"{iters // 2}", 32, (iters // 2,)),
                                ("uniform 64^3", 64, ())):

@@ -92,10 +92,11 @@ def field_meshes(kind, res, sd, training, weighted, seeds=12):
 
 def reconstruction_meshes(res=48, iters=300):
     import mi_flexicubes as mf
+    from mi_flexicubes import resources
     from mi_flexicubes.fit import FitConfig, fit
 
     out = os.path.join(tempfile.mkdtemp(), "run")
-    fit(os.path.join(ROOT, "tests", "data", "meshes", "spot.obj"), out,
+    fit(resources.demo_mesh(), out,
         FitConfig(res=res, iters=iters, views=8, image_size=128), progress=False)
     c = np.load(os.path.join(out, "checkpoint.npz"))
     fc = mf.FlexiCubes(res)

@@ -9,6 +9,7 @@ import pytest
 
 import mi_flexicubes as mf
 from mi_flexicubes import render as R
+from mi_flexicubes import resources
 
 XML = """<scene version="3.0.0">
   <shape type="flexicubes" id="fc">
@@ -55,7 +56,7 @@ def test_init_from_files(tmp_path):
     for name in ("g.npy", "g.npz"):
         shape = mi.load_string(XML.format(init=tmp_path / name)).shapes()[0]
         np.testing.assert_array_equal(shape.sdf.numpy(), s)
-    mesh = os.path.join(os.path.dirname(__file__), "data", "meshes", "spot.obj")
+    mesh = resources.demo_mesh()
     scene = mi.load_string(XML.format(init=mesh))
     import trimesh
 
