@@ -6,17 +6,24 @@ all arrays are float32, x fastest):
 =========  ===============  ==============================================
 argument   items x channels  accepted shapes (besides a flat mi.Float)
 =========  ===============  ==============================================
-sdf        vertices x 1      ``(Nv,)``, ``(nz, ny, nx)``
-deform     vertices x 3      ``(Nv, 3)``, ``(nz, ny, nx, 3)``, mi.Vector3f
-features   vertices x C      ``(Nv, C)``, ``(nz, ny, nx, C)``, mi.Vector3f
-alpha      cubes x 8         ``(Nc, 8)``, ``(rz, ry, rx, 8)``; corner order of
+sdf        vertices x 1      ``(Nv,)``, ``(nx, ny, nz)``
+deform     vertices x 3      ``(Nv, 3)``, ``(nx, ny, nz, 3)``, mi.Vector3f
+features   vertices x C      ``(Nv, C)``, ``(nx, ny, nz, C)``, mi.Vector3f
+alpha      cubes x 8         ``(Nc, 8)``, ``(rx, ry, rz, 8)``; corner order of
                              :data:`mi_flexicubes.tables.CORNER_OFFSETS`
-beta       cubes x 12        ``(Nc, 12)``, ``(rz, ry, rx, 12)``; edge order of
+beta       cubes x 12        ``(Nc, 12)``, ``(rx, ry, rz, 12)``; edge order of
                              :data:`mi_flexicubes.tables.EDGE_CORNERS`
-gamma      cubes x 1         ``(Nc,)``, ``(rz, ry, rx)``
+gamma      cubes x 1         ``(Nc,)``, ``(rx, ry, rz)``
 =========  ===============  ==============================================
 
-``Nv = nx ny nz`` with ``n = r + 1`` per axis, ``Nc = rx ry rz``. Weights are raw
+``Nv = nx ny nz`` with ``n = r + 1`` per axis, ``Nc = rx ry rz``. The flat
+forms (a flat ``mi.Float`` of width ``N C``, ``(N C,)``, ``(N, C)``) hold
+items in grid order, x fastest (``index = item * C + channel``). The
+grid-shaped forms, numpy arrays or ``mi.TensorXf``, are indexed
+``[x, y, z]`` (``[x, y, z, c]``), numpy's ``indexing="ij"`` convention (that
+of ``np.meshgrid(xs, ys, zs, indexing="ij")`` and of scikit-image), and are
+re-ordered into grid order (a transpose for numpy, a differentiable gather
+for a ``TensorXf``; :mod:`mi_flexicubes.inputs`). Weights are raw
 (pre-activation) values: alpha and beta pass through ``tanh(x) * weight_scale
 + 1``, gamma through ``sigmoid(x) * weight_scale + (1 - weight_scale) / 2``;
 an absent weight is 1. ``deform`` moves vertex ``i`` by ``tanh(deform_i) *
@@ -32,7 +39,20 @@ from .extract import extract_surface, grid_position, vertex_coords
 from .grid import Grid
 from .inputs import as_flat, extraction_inputs
 from .mesh import FlexiCubesMesh
-from .variant import select_variant
+
+_VARIANT_HINT = ("call mi_flexicubes.select_variant('llvm_ad_rgb') (or mi.set_variant with a *_ad_* variant) "
+                 "first")
+
+
+def require_ad_variant(owner: str) -> None:
+    """RuntimeError (one line, naming ``owner``) unless a JIT AD Mitsuba
+    variant (``llvm_ad_*``, ``cuda_ad_*``) is set; nothing is selected here,
+    so the process-wide variant stays the caller's choice."""
+    v = mi.variant()
+    if v is None:
+        raise RuntimeError(f"{owner}: no Mitsuba variant is set; {_VARIANT_HINT}")
+    if not (dr.is_jit_v(mi.Float) and dr.is_diff_v(mi.Float)):
+        raise RuntimeError(f"{owner}: the Mitsuba variant {v!r} is not a JIT AD variant; {_VARIANT_HINT}")
 
 
 class FlexiCubes:
@@ -42,14 +62,16 @@ class FlexiCubes:
         resolution: cubes per axis, an int or ``(rx, ry, rz)``.
         bbox: ``((xmin, ymin, zmin), (xmax, ymax, zmax))``, the box the grid spans.
 
-    Selects a Mitsuba variant (with the LLVM version check of
-    :func:`mi_flexicubes.select_variant`) if none is set yet.
+    Needs a JIT AD Mitsuba variant (``llvm_ad_rgb``, ``cuda_ad_rgb``, ...),
+    selected beforehand with :func:`mi_flexicubes.select_variant` or
+    ``mi.set_variant``; raises :class:`RuntimeError` otherwise (it never sets
+    one itself). Raises :class:`ValueError` naming ``resolution`` for a grid
+    beyond Dr.Jit's array size (:mod:`mi_flexicubes.grid`).
     """
 
     def __init__(self, resolution, bbox=((-1, -1, -1), (1, 1, 1))):
         self.grid = Grid.create(resolution, bbox)
-        if mi.variant() is None:
-            select_variant()
+        require_ad_variant("FlexiCubes")
         self._grid_vertices = None
 
     @property

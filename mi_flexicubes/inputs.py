@@ -1,14 +1,30 @@
-"""Checking and flattening the per-vertex and per-cube input arrays.
+r"""Checking and flattening the per-vertex and per-cube input arrays.
 
 Every input becomes one flat ``mi.Float`` in the package's layout (item
 fastest-varying last: ``index = item * channels + channel``, items in grid
-order, x fastest). Accepted forms, for ``n`` items of ``ch`` channels on a grid
-whose per-item array shape is ``grid_shape`` (``(nz, ny, nx)`` for vertices,
-``(rz, ry, rx)`` for cubes):
+order, x fastest: item ``i + nx (j + ny k)`` is vertex or cube ``(i, j, k)``).
+Accepted forms, for ``n`` items of ``ch`` channels on a grid whose per-item
+array shape is ``grid_shape`` (``(nx, ny, nz)`` for vertices, ``(rx, ry, rz)``
+for cubes, :attr:`mi_flexicubes.grid.Grid.vertex_shape` and
+:attr:`~mi_flexicubes.grid.Grid.cube_shape`):
 
 * a flat Dr.Jit ``Float`` of width ``n * ch`` (kept as is, gradients included);
-* a Dr.Jit ``TensorXf`` or a numpy array of shape ``(n * ch,)``, ``(n, ch)``,
-  ``grid_shape + (ch,)`` or, with ``ch == 1``, ``grid_shape``;
+* a Dr.Jit ``TensorXf`` or a numpy array of shape ``(n * ch,)`` or ``(n, ch)``,
+  items in grid order (kept as is);
+* a Dr.Jit ``TensorXf`` or a numpy array of shape ``grid_shape + (ch,)`` or,
+  with ``ch == 1``, ``grid_shape``, indexed ``[x, y, z]`` (``[x, y, z, c]``):
+  numpy's ``indexing="ij"`` convention, as from
+  ``np.meshgrid(xs, ys, zs, indexing="ij")`` or scikit-image. Its C order is
+  z fastest, so it is re-ordered,
+
+  .. math::
+
+      \mathrm{out}[(i + n_x (j + n_y k))\,ch + c] = a[((i\,n_y + j)\,n_z + k)\,ch + c],
+
+  by a transpose for numpy and by a Dr.Jit gather (differentiable: its
+  adjoint scatters the gradient back to the tensor's entries) for a
+  ``TensorXf``. A flat numpy array ``f`` in grid order is
+  ``f.reshape(nz, ny, nx).transpose(2, 1, 0)`` in this layout;
 * with ``ch == 3``, a Dr.Jit 3-vector (``mi.Vector3f``, ``mi.Point3f``) of width ``n``.
 
 Anything else raises :class:`ValueError` naming the argument.
@@ -19,6 +35,8 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 import numpy as np
+
+from .grid import MAX_ARRAY_SIZE
 
 
 def _shapes(n: int, ch: int, grid_shape: tuple | None) -> list[tuple]:
@@ -38,10 +56,13 @@ def _describe(shapes) -> str:
 def as_flat(name: str, value, n: int, ch: int, grid_shape: tuple):
     """Convert ``value`` to a flat ``mi.Float`` of width ``n * ch``."""
     shapes = _shapes(n, ch, grid_shape)
+    if n * ch > MAX_ARRAY_SIZE:
+        raise ValueError(f"{name}: {n} items x {ch} channels = {n * ch} values, more than Dr.Jit's "
+                         f"array limit of {MAX_ARRAY_SIZE}")
     if isinstance(value, mi.TensorXf):
         if tuple(value.shape) not in shapes:
             raise ValueError(f"{name}: expected shape {_describe(shapes)}, got {tuple(value.shape)}")
-        flat = value.array
+        flat = value.array if len(value.shape) <= 2 else _xyz_to_flat(value.array, grid_shape, ch)
     elif isinstance(value, mi.Float):
         if dr.width(value) != n * ch:
             raise ValueError(f"{name}: expected a Float of width {n * ch} ({n} x {ch}), got width {dr.width(value)}")
@@ -61,8 +82,24 @@ def as_flat(name: str, value, n: int, ch: int, grid_shape: tuple):
             raise ValueError(f"{name}: expected an array of numbers, got {type(value).__name__}") from None
         if arr.shape not in shapes:
             raise ValueError(f"{name}: expected shape {_describe(shapes)}, got {arr.shape}")
+        if arr.ndim > 2:  # [x, y, z(, c)] -> [z, y, x(, c)]: C order is then x fastest
+            arr = arr.transpose((2, 1, 0) + tuple(range(3, arr.ndim)))
         flat = mi.Float(np.ascontiguousarray(arr).ravel())
     return flat
+
+
+def _xyz_to_flat(src, grid_shape: tuple, ch: int):
+    """The entries of a C-order ``(nx, ny, nz, ch)`` array (flat ``src``,
+    z fastest) in the package's layout (x fastest), by one differentiable
+    gather (see the module docstring); the indices are a permutation, so the
+    adjoint is a plain scatter."""
+    nx, ny, nz = (int(d) for d in grid_shape)
+    idx = dr.arange(mi.UInt32, nx * ny * nz * ch)
+    item, c = (idx, 0) if ch == 1 else (idx // ch, idx % ch)
+    i = item % nx
+    t = item // nx
+    j, k = t % ny, t // ny
+    return dr.gather(mi.Float, src, ((i * ny + j) * nz + k) * ch + c, mode=dr.ReduceMode.Permute)
 
 
 def feature_channels(name: str, value, n: int, grid_shape: tuple) -> int:
@@ -94,7 +131,8 @@ def feature_channels(name: str, value, n: int, grid_shape: tuple) -> int:
 def extraction_inputs(n_vertices: int, n_cells: int, vertex_shape, cell_shape, *, sdf, alpha=None, beta=None,
                       gamma=None, deform=None, features=None, weight_scale: float = 0.99) -> dict:
     """The checked, flat inputs of an extraction (``vertex_shape`` /
-    ``cell_shape``: the grid layouts also accepted, None where there is none):
+    ``cell_shape``: the ``[x, y, z]`` grid shapes also accepted, ``(nx, ny, nz)``
+    and ``(rx, ry, rz)``, None where there is none):
     ``sdf``, ``alpha``, ``beta``, ``gamma``, ``deform``, ``features`` (flat
     ``mi.Float`` or None), ``n_features`` and ``weight_scale``."""
     nv, nc, vs, cs = n_vertices, n_cells, vertex_shape, cell_shape

@@ -7,6 +7,12 @@ fastest (:mod:`mi_flexicubes.grid`). Cube corners are the same in both
 (corner ``c`` at ``(c & 1, (c >> 1) & 1, (c >> 2) & 1)``). kaolin's 12 cube
 edges are the corner pairs :data:`KAOLIN_EDGES`; they map onto this package's
 edges (:data:`mi_flexicubes.tables.EDGE_CORNERS`) by their corners.
+kaolin's z-fastest order is the C order of an array indexed ``[x, y, z]``, so
+its sdf, deform, features, alpha and gamma reshaped to
+:attr:`~mi_flexicubes.grid.Grid.vertex_shape` / ``cube_shape`` (plus the
+channel axis) are also valid grid-shaped inputs as they are; beta needs the
+edge permutation of :func:`from_kaolin_layout`, which returns flat arrays in
+this package's order.
 
 Both use the same activations for alpha, beta and gamma, and a deformation of
 ``tanh(d) * cell / 2`` (kaolin's examples: ``(1 - 1e-8) / (2 R) * tanh(d)`` on

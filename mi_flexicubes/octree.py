@@ -75,9 +75,9 @@ import numpy as np
 
 from . import tables
 from .extract import _compact, _Corners, _tables, dual_vertices, orient_quads, triangulate
+from .flexicubes import require_ad_variant
 from .inputs import extraction_inputs
 from .mesh import FlexiCubesMesh
-from .variant import select_variant
 
 _NONE = np.uint32(0xFFFFFFFF)
 _FINER = np.uint32(0xFFFFFFFE)
@@ -166,12 +166,18 @@ class Octree:
     Use :meth:`uniform` and :meth:`refine`; leaves of :meth:`uniform` are
     numbered like the cubes of :class:`mi_flexicubes.FlexiCubes` (x fastest),
     so an unrefined octree extracts the same mesh as the uniform grid.
+
+    Needs a JIT AD Mitsuba variant set beforehand (:class:`RuntimeError`
+    otherwise; it never sets one), and refuses (:class:`ValueError`) a root
+    grid or a leaf count beyond Dr.Jit's array size (:mod:`mi_flexicubes.grid`).
     """
 
     def __init__(self, root_res, bbox=((-1, -1, -1), (1, 1, 1)), levels=None, coords=None):
-        from .grid import _parse_bbox, _parse_resolution
+        from .grid import MAX_ARRAY_SIZE, _parse_bbox, _parse_resolution, check_size
 
+        require_ad_variant("Octree")
         self.root_res = np.array(_parse_resolution(root_res), np.int64)
+        check_size(tuple(self.root_res))  # before the root grid's leaves are built
         lo, hi = _parse_bbox(bbox)
         self.bbox_min, self.bbox_max = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
         if levels is None:
@@ -184,8 +190,9 @@ class Octree:
         if len(self.levels) != len(self.coords):
             raise ValueError(f"levels/coords: expected one level per leaf, got {len(self.levels)} levels "
                              f"for {len(self.coords)} leaves")
-        if mi.variant() is None:
-            select_variant()
+        if 12 * len(self.levels) > MAX_ARRAY_SIZE:
+            raise ValueError(f"levels: {len(self.levels)} leaves need {12 * len(self.levels)} beta entries "
+                             f"(12 per leaf), more than Dr.Jit's array limit of {MAX_ARRAY_SIZE}")
         self._index = {}
         for lv in np.unique(self.levels):
             ids = np.nonzero(self.levels == lv)[0]

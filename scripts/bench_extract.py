@@ -55,7 +55,7 @@ def worker(method, res, shape, repeats):
     dr.eval(sdf)
     sdf_np = None
     if method == "skimage":
-        sdf_np = sdf.numpy().reshape(fc.grid.vertex_shape)
+        sdf_np = sdf.numpy().reshape(fc.grid.vertex_shape[::-1]).transpose(2, 1, 0)  # [x, y, z]
     fc._grid_vertices = None
     out = {}
 

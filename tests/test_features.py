@@ -28,7 +28,7 @@ def test_feature_layouts_agree():
     rng = np.random.default_rng(0)
     f2 = rng.normal(size=(fc.n_vertices, 2)).astype(np.float32)
     a = fc.extract(s, features=f2).features.numpy()
-    b = fc.extract(s, features=f2.reshape(fc.grid.vertex_shape + (2,))).features.numpy()
+    b = fc.extract(s, features=f2.reshape(fc.grid.vertex_shape[::-1] + (2,)).transpose(2, 1, 0, 3)).features.numpy()
     c = fc.extract(s, features=mi.TensorXf(f2)).features.numpy()
     d = fc.extract(s, features=mi.Float(f2.ravel())).features.numpy()
     for x in (b, c, d):

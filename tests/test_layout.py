@@ -52,3 +52,21 @@ def test_converter_rejects_bad_shapes():
         mf.from_kaolin_layout(2, sdf=np.zeros(26))
     with pytest.raises(ValueError, match="weights"):
         mf.from_kaolin_layout(2, weights=np.zeros(8))
+
+
+def test_kaolin_order_is_the_xyz_grid_layout():
+    """kaolin's z-fastest arrays reshaped to the [x, y, z] grid shapes give the
+    same mesh as the converter's flat arrays."""
+    res = (4, 3, 5)
+    fc = mf.FlexiCubes(res)
+    ours = -0.45 + np.linalg.norm(fc.grid_vertices.numpy().T, axis=1)
+    rng = np.random.default_rng(2)
+    alpha, gamma = rng.normal(size=(fc.n_cubes, 8)), rng.normal(size=fc.n_cubes)
+    kaolin = mf.to_kaolin_layout(res, sdf=ours, alpha=alpha, gamma=gamma)
+    a = fc.extract(ours.astype(np.float32), alpha=alpha, gamma=gamma).numpy()
+    b = fc.extract(kaolin["sdf"].reshape(fc.grid.vertex_shape),
+                   alpha=kaolin["alpha"].reshape(fc.grid.cube_shape + (8,)),
+                   gamma=kaolin["gamma"].reshape(fc.grid.cube_shape)).numpy()
+    assert len(a[1]) > 0
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
