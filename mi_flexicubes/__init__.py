@@ -6,7 +6,10 @@ Optimization", SIGGRAPH 2023. See ``docs/algorithm.md`` for the equations and
 
 Importing the package prepares Dr.Jit to load a libLLVM >= 17 (see
 :mod:`mi_flexicubes.variant`); select a variant with :func:`select_variant`
-(or let :class:`FlexiCubes` pick one) before building arrays.
+(or ``mi.set_variant`` with a ``*_ad_*`` variant) before building arrays:
+:class:`FlexiCubes` and :class:`Octree` raise RuntimeError without one. The
+``flexicubes`` shape plugin is registered in every JIT AD variant, whenever it
+is set.
 """
 
 from .variant import _prepare_llvm_path
@@ -21,10 +24,12 @@ from .variant import check_llvm, select_variant  # noqa: E402
 
 import mitsuba as _mi  # noqa: E402
 
-if _mi.variant() is not None:
-    from .shape import register as _register
+from . import shape as _shape  # noqa: E402
 
-    _register()
+# the plugin is registered in every JIT AD variant, whichever is set first
+# and after every later switch (as Mitsuba reloads its own Python plugins)
+_mi.detail.add_variant_callback(_shape.on_variant_change)
+_shape.register()
 
 __all__ = ["FlexiCubes", "FlexiCubesMesh", "Octree", "from_kaolin_layout", "to_kaolin_layout",
            "select_variant", "check_llvm"]

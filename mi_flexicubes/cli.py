@@ -1,13 +1,18 @@
 """Command line: ``mi-flexicubes demo | fit | extract | shapes``.
 
-* ``demo``: a short reconstruction of the bundled Spot mesh (by default
-  32^3, 300 iterations, 8 views of 64^2: a few minutes on two cores), with
-  its mesh, renders and metrics under ``--out``;
-* ``fit``: the full reconstruction (:mod:`mi_flexicubes.fit`);
+* ``demo``: a short reconstruction of the bundled Spot mesh (32^3, 300
+  iterations, 8 views of 64^2 by default), with its mesh, renders and metrics
+  under ``--out``;
+* ``fit``: the full reconstruction (:mod:`mi_flexicubes.fit`); its flags are
+  generated from :class:`~mi_flexicubes.recon.config.FitConfig`;
 * ``extract``: sample a built-in SDF, extract the FlexiCubes mesh (on an
   adaptive octree with ``--levels``), write a PLY and print its statistics;
 * ``shapes``: ``extract`` for the torus, the sphere and (with QEF) the
   rotated cube.
+
+Exit status: 0 done; 2 bad usage or input (a one-line message naming the
+flag or file); 3 a result that is not usable (a fit that did not converge, an
+empty surface), its outputs kept; 130 interrupted.
 """
 
 from __future__ import annotations
@@ -17,6 +22,30 @@ import json
 import os
 import sys
 import time
+
+#: exit statuses (see the module docstring)
+EXIT_USAGE, EXIT_FAILED, EXIT_INTERRUPTED = 2, 3, 130
+
+DESCRIPTION = ("FlexiCubes isosurface extraction and multi-view reconstruction with Mitsuba 3 "
+               "(Dr.Jit arrays, differentiable end to end).")
+VARIANT_HELP = ("Mitsuba variant to run in (default: cuda_ad_rgb when a CUDA device is usable, else "
+                "llvm_ad_rgb; or the MI_FLEXICUBES_VARIANT environment variable)")
+
+#: the demo's options where they differ from the fit's (shown in its --help)
+DEMO_DEFAULTS = dict(res=32, iters=300, views=8, image_size=64, checkpoint_every=50, snapshot_every=25)
+
+
+class UsageError(Exception):
+    """Bad usage: printed as one line, exit status 2."""
+
+
+def _demo_mesh():
+    from .resources import demo_mesh
+
+    return demo_mesh()
+
+
+DEMO_MESH = _demo_mesh()
 
 
 def _stats(mesh, elapsed):
@@ -31,15 +60,27 @@ def _stats(mesh, elapsed):
                 seconds=round(elapsed, 4))
 
 
-def _extract(shape, res, qef, variant, levels=0, tol=0.05):
+def _select_variant(args):
     import mi_flexicubes as mf
 
-    mf.select_variant(variant)
+    try:
+        return mf.select_variant(getattr(args, "variant", None))
+    except ValueError as e:
+        raise UsageError(f"--{e}") from None
+
+
+def _extract(shape, res, qef, levels=0, tol=0.05):
     import mitsuba as mi
     import numpy as np
 
+    import mi_flexicubes as mf
     from mi_flexicubes import sdf as sdfs
+    from mi_flexicubes.grid import Grid, check_memory
 
+    try:
+        check_memory(Grid.create(res), training=False)
+    except (ValueError, MemoryError) as e:
+        raise UsageError(f"--res: {str(e).split(': ', 1)[-1]}") from None
     f, grad = sdfs.get(shape)
     if levels:  # an adaptive octree refined where the grid misses the SDF
 
@@ -69,14 +110,32 @@ def _write(mesh, path):
 
 
 def cmd_extract(args):
-    if args.levels < 0 or not args.tol > 0:
-        raise SystemExit("mi-flexicubes extract: --levels: expected an integer >= 0 and --tol a number > 0")
-    mesh, el = _extract(args.shape, args.res, args.qef, args.variant, args.levels, args.tol)
+    if args.res < 1:
+        raise UsageError(f"--res: expected an integer >= 1, got {args.res}")
+    if args.levels < 0:
+        raise UsageError(f"--levels: expected an integer >= 0, got {args.levels}")
+    if not args.tol > 0:
+        raise UsageError(f"--tol: expected a number > 0, got {args.tol}")
+    _select_variant(args)
+    mesh, el = _extract(args.shape, args.res, args.qef, args.levels, args.tol)
+    if mesh.is_empty:
+        print(f"mi-flexicubes extract: the {args.shape} has no surface on a {args.res}^3 grid (no cube "
+              f"crosses it); nothing written: use a finer --res", file=sys.stderr)
+        return EXIT_FAILED
     _write(mesh, args.out)
     st = _stats(mesh, el)
     st["out"] = args.out
     print(json.dumps(st, indent=2))
     return 0
+
+
+def _flagged(message: str) -> str:
+    """A library message that starts with an option's field name, with the
+    command line's flag instead (``w_sdf: ...`` -> ``--w-sdf: ...``)."""
+    from .recon.config import flag, is_option
+
+    name, sep, rest = message.partition(": ")
+    return f"{flag(name)}: {rest}" if sep and is_option(name) else message
 
 
 def _run_fit(command, reference, out, cfg, resume):
@@ -87,31 +146,37 @@ def _run_fit(command, reference, out, cfg, resume):
     try:
         return fit(reference, out, cfg, resume=resume), 0
     except RunError as e:
-        print(f"mi-flexicubes {command}: {e}", file=sys.stderr)
-        return None, 2
+        print(f"mi-flexicubes {command}: {_flagged(str(e))}", file=sys.stderr)
+        return None, EXIT_USAGE
     except KeyboardInterrupt:
-        print(f"\ninterrupted: continue with the same command and --resume (checkpoints in {out})",
-              file=sys.stderr)
-        return None, 130
+        if os.path.isfile(os.path.join(out, "checkpoint.npz")):
+            hint = f"continue with the same command and --resume (the last checkpoint is in {out})"
+        else:
+            hint = "interrupted before the first checkpoint, nothing to continue: run the same command again"
+        print(f"\nmi-flexicubes {command}: interrupted; {hint}", file=sys.stderr)
+        return None, EXIT_INTERRUPTED
 
 
-DEMO_MESH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                         "tests", "data", "meshes", "spot.obj")
+def _report_failure(command, report, out):
+    if report.get("converged", True):
+        return 0
+    print(f"mi-flexicubes {command}: FAILED: {report.get('warning', 'the fit did not converge')} "
+          f"(outputs kept in {out})", file=sys.stderr)
+    return EXIT_FAILED
 
 
 def cmd_demo(args):
-    import mi_flexicubes as mf
+    from .recon.config import ConfigError, from_arguments
 
-    mf.select_variant(args.variant)
-    from .fit import FitConfig
-
+    _select_variant(args)
     if not os.path.isfile(DEMO_MESH):
-        print(f"mi-flexicubes demo: the bundled mesh {DEMO_MESH} is missing", file=sys.stderr)
-        return 2
-    cfg = FitConfig(res=args.res, iters=args.iters, views=8, image_size=args.image_size,
-                    checkpoint_every=50, snapshot_every=25)
-    print(f"reconstructing {DEMO_MESH} at {args.res}^3 from 8 rendered views "
-          f"({args.iters} iterations) into {args.out}")
+        raise UsageError(f"the bundled mesh {DEMO_MESH} is missing: reinstall mi-flexicubes")
+    try:
+        cfg = from_arguments(args, DEMO_DEFAULTS)
+    except ConfigError as e:
+        raise UsageError(_flagged(str(e))) from None
+    print(f"reconstructing {DEMO_MESH} at {cfg.res}^3 from {cfg.views} rendered views "
+          f"({cfg.iters} iterations) into {args.out}")
     report, rc = _run_fit("demo", DEMO_MESH, args.out, cfg, args.resume)
     if report is None:
         return rc
@@ -123,14 +188,17 @@ def cmd_demo(args):
           f"metrics: {os.path.join(args.out, 'metrics.json')}")
     ok = m["non_manifold_edges"] == 0 and report["mask_iou"] > 0.8
     print("demo ok" if ok else "DEMO FAILED: the reconstruction did not converge")
-    return 0 if ok else 1
+    return 0 if ok else EXIT_FAILED
 
 
 def cmd_shapes(args):
+    _select_variant(args)
+    if args.res < 2:
+        raise UsageError(f"--res: expected an integer >= 2, got {args.res}")
     os.makedirs(args.out, exist_ok=True)
     report = {}
     for shape, qef in (("torus", False), ("sphere", False), ("cube", True)):
-        mesh, el = _extract(shape, args.res, qef, args.variant)
+        mesh, el = _extract(shape, args.res, qef)
         path = os.path.join(args.out, f"{shape}{'_qef' if qef else ''}.ply")
         _write(mesh, path)
         report[os.path.basename(path)] = _stats(mesh, el)
@@ -139,28 +207,21 @@ def cmd_shapes(args):
         json.dump(report, fh, indent=2)
     ok = all(r["watertight"] and r["winding_consistent"] and r["volume"] > 0 for r in report.values())
     print("all meshes closed and outward-wound" if ok else "DEFECT: a mesh is not closed")
-    return 0 if ok else 1
+    return 0 if ok else EXIT_FAILED
 
 
 def cmd_fit(args):
-    import mi_flexicubes as mf
+    from .recon.config import ConfigError, from_arguments
 
-    mf.select_variant(args.variant)
-    from dataclasses import fields
-
-    from .fit import FitConfig
-
-    cfg = FitConfig(**{f.name: getattr(args, f.name) for f in fields(FitConfig)
-                       if getattr(args, f.name, None) is not None})
-    cfg.refine_at = tuple(cfg.refine_at)
-    for name in ("res", "iters", "views", "image_size", "batch", "spp", "checkpoint_every"):
-        if getattr(cfg, name) < 1:
-            raise SystemExit(f"mi-flexicubes fit: --{name.replace('_', '-')}: expected an integer >= 1, "
-                             f"got {getattr(cfg, name)}")
+    _select_variant(args)
+    try:
+        cfg = from_arguments(args)
+    except ConfigError as e:
+        raise UsageError(_flagged(str(e))) from None
     report, rc = _run_fit("fit", args.reference, args.out, cfg, args.resume)
     if report is None:
         return rc
-    summary = {k: report[k] for k in ("faces", "vertices", "mask_iou") if k in report}
+    summary = {k: report[k] for k in ("faces", "vertices", "mask_iou", "converged") if k in report}
     if report.get("metrics"):
         summary.update({k: report["metrics"][k] for k in ("cd", "f1", "ecd", "ef1", "sa_lt_10deg_pct",
                                                            "non_manifold_edges", "non_manifold_vertices",
@@ -170,79 +231,82 @@ def cmd_fit(args):
     print(json.dumps(summary, indent=2))
     extra = f", {os.path.join(args.out, 'tets.msh')}" if report.get("tets") else ""
     print(f"wrote {os.path.join(args.out, 'mesh.ply')}{extra} and {os.path.join(args.out, 'metrics.json')}")
-    return 0
+    return _report_failure("fit", report, args.out)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors and exit status 2."""
+
+    def error(self, message):
+        self.exit(EXIT_USAGE, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+    from .recon.config import add_arguments
+
+    fmt = argparse.ArgumentDefaultsHelpFormatter
+    p = _Parser(prog="mi-flexicubes", description=DESCRIPTION, formatter_class=fmt)
+    p.add_argument("--version", action="version", version=f"mi-flexicubes {__version__}")
+    p.add_argument("--variant", default=None, help=VARIANT_HELP)
+    # --variant after the subcommand too (it then overrides the one before)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--variant", default=argparse.SUPPRESS, help=VARIANT_HELP)
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND", parser_class=_Parser)
+
+    e = sub.add_parser("extract", parents=[common], formatter_class=fmt,
+                       help="extract a built-in SDF and write a PLY",
+                       description="Sample a built-in SDF on a grid, extract its FlexiCubes mesh, write a PLY "
+                                   "and print its statistics.")
+    e.add_argument("--shape", default="sphere", choices=["sphere", "torus", "cube"], help="the built-in SDF")
+    e.add_argument("--res", type=int, default=64, help="grid resolution: cubes per axis")
+    e.add_argument("--qef", action="store_true", help="QEF placement with the analytic gradient")
+    e.add_argument("--levels", type=int, default=0,
+                   help="refine an adaptive octree this many levels where the grid misses the SDF")
+    e.add_argument("--tol", type=float, default=0.05, help="refinement tolerance, a fraction of a cell")
+    e.add_argument("--out", default="out/mesh.ply", help="the PLY file to write")
+
+    d = sub.add_parser("shapes", parents=[common], formatter_class=fmt,
+                       help="extract the built-in shapes and print their statistics",
+                       description="Extract the torus, the sphere and (with QEF) the rotated cube.")
+    d.add_argument("--res", type=int, default=64, help="grid resolution: cubes per axis")
+    d.add_argument("--out", default="out/shapes", help="the folder to write the PLY files and stats.json to")
+
+    dm = sub.add_parser("demo", parents=[common],
+                        help="a short reconstruction of the bundled Spot mesh",
+                        description="Reconstruct the bundled Spot mesh from views rendered of it (a short form "
+                                    "of `fit`); exit status 3 when it did not converge.")
+    add_arguments(dm, DEMO_DEFAULTS, only=("res", "iters", "views", "image_size", "seed"))
+    dm.add_argument("--out", default="out/demo", help="the output folder (default: out/demo)")
+    dm.add_argument("--resume", action="store_true", help="continue an interrupted demo")
+
+    fp = sub.add_parser("fit", parents=[common],
+                        help="reconstruct a reference mesh or image folder by inverse rendering",
+                        description="Optimise a FlexiCubes shape so that its renders match a reference mesh's "
+                                    "(or a folder of masks with cameras.json); see docs/reconstruction.md. "
+                                    "Exit status 3 when the fit did not converge (outputs kept).")
+    fp.add_argument("reference", help="a mesh file (.obj, .ply, ...) or a folder with masks and cameras.json")
+    fp.add_argument("--out", required=True, help="the output folder (new or empty, or this run's to --resume)")
+    fp.add_argument("--resume", action="store_true", help="continue the run saved in --out (a finished run: "
+                    "write its outputs again, with --tets and --drop-bubbles as given)")
+    add_arguments(fp)
+    return p
 
 
 def main(argv=None):
-    from .fit import DEPTH_LOSSES, SDF_LOSSES
-
-    p = argparse.ArgumentParser(prog="mi-flexicubes", description=__doc__.splitlines()[0])
-    p.add_argument("--variant", default=None, help="Mitsuba variant (default: cuda_ad_rgb if available, else llvm_ad_rgb)")
-    sub = p.add_subparsers(dest="cmd", required=True)
-    e = sub.add_parser("extract", help="extract a built-in SDF and write a PLY")
-    e.add_argument("--shape", default="sphere", choices=["sphere", "torus", "cube"])
-    e.add_argument("--res", type=int, default=64)
-    e.add_argument("--qef", action="store_true", help="QEF placement with the analytic gradient")
-    e.add_argument("--levels", type=int, default=0,
-                   help="refine an adaptive octree this many levels where the grid misses the SDF (default 0)")
-    e.add_argument("--tol", type=float, default=0.05, help="refinement tolerance, a fraction of a cell (default 0.05)")
-    e.add_argument("--out", default="out/mesh.ply")
-    d = sub.add_parser("shapes", help="extract the built-in shapes and print their statistics")
-    d.add_argument("--res", type=int, default=64)
-    d.add_argument("--out", default="out/shapes")
-    dm = sub.add_parser("demo", help="a short reconstruction of the bundled Spot mesh")
-    dm.add_argument("--res", type=int, default=32)
-    dm.add_argument("--iters", type=int, default=300)
-    dm.add_argument("--image-size", dest="image_size", type=int, default=64)
-    dm.add_argument("--out", default="out/demo")
-    dm.add_argument("--resume", action="store_true", help="continue an interrupted demo")
-    fp = sub.add_parser("fit", help="reconstruct a reference mesh or image folder by inverse rendering")
-    fp.add_argument("reference", help="a mesh file (.obj, .ply, ...) or a folder with masks and cameras.json")
-    fp.add_argument("--res", type=int, default=64)
-    fp.add_argument("--iters", type=int, default=1000)
-    fp.add_argument("--views", type=int, default=8)
-    fp.add_argument("--image-size", dest="image_size", type=int, default=128)
-    fp.add_argument("--batch", type=int, default=None, help="views rendered per iteration (default 4)")
-    fp.add_argument("--seed", type=int, default=0)
-    fp.add_argument("--spp", type=int, default=None)
-    fp.add_argument("--init", default=None, help="sphere (default), random, or an SDF/mesh file")
-    fp.add_argument("--w-sdf", dest="w_sdf", type=float, default=None,
-                    help="weight of the SDF loss against a closed reference mesh (paper: 2000; default off)")
-    fp.add_argument("--sdf-loss", dest="sdf_loss", choices=SDF_LOSSES, default=None,
-                    help="what the SDF loss measures: the interpolated grid SDF (grid, the default) or the "
-                         "signed distance to the extracted mesh (mesh, as the paper's benchmark code)")
-    fp.add_argument("--sdf-samples", dest="sdf_samples", type=int, default=None,
-                    help="SDF-loss points per iteration with --sdf-loss mesh (default 1000)")
-    fp.add_argument("--sdf-scale", dest="sdf_scale", type=float, default=None,
-                    help="with --sdf-loss grid: fit the grid SDF to this multiple of the reference's distance "
-                         "(default in docs/reconstruction.md)")
-    fp.add_argument("--w-dev", dest="w_dev", type=float, default=None,
-                    help="weight of the L_dev regulariser (default 0.5, the paper's benchmark code; see "
-                         "docs/reconstruction.md for the SDF loss)")
-    fp.add_argument("--lr-decay", dest="lr_decay", type=float, default=None,
-                    help="learning rates times 10^(-D * iteration) (default 2e-4, the paper's code; 0: constant)")
-    fp.add_argument("--no-depth", dest="depth", action="store_false", default=None)
-    fp.add_argument("--depth-loss", dest="depth_loss", choices=DEPTH_LOSSES, default=None,
-                    help="depth term: the per-pixel |difference| averaged over all pixels (norm, the default, as "
-                         "the paper's benchmark code) or the mean squared difference on pixels covered in both (l2)")
-    fp.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=None)
-    fp.add_argument("--refine-at", dest="refine_at", type=int, nargs="+", default=None,
-                    help="iterations at which to refine the grid adaptively (an octree): the surface cells "
-                         "with the largest running image-loss gradient are split")
-    fp.add_argument("--refine-fraction", dest="refine_fraction", type=float, default=None,
-                    help="share of the surface cells split at each refinement (default 0.3)")
-    fp.add_argument("--tets", action="store_true", default=None,
-                    help="also write OUT/tets.msh, a tetrahedral mesh of the result (Gmsh MSH 2.2)")
-    fp.add_argument("--drop-bubbles", dest="drop_bubbles", action="store_true", default=None,
-                    help="write the final outputs without bubbles (12-triangle closed surfaces around single grid "
-                         "vertices of the other sign than all six neighbours; see docs/reconstruction.md)")
-    fp.add_argument("--out", required=True)
-    fp.add_argument("--resume", action="store_true", help="continue the run saved in --out (a finished run: "
-                    "write its outputs again, with --tets and --drop-bubbles as given)")
+    p = build_parser()
     args = p.parse_args(argv)
-    if getattr(args, "res", 1) < 1:
-        p.error(f"--res: expected an integer >= 1, got {args.res}")
-    return {"extract": cmd_extract, "shapes": cmd_shapes, "demo": cmd_demo, "fit": cmd_fit}[args.cmd](args)
+    commands = {"extract": cmd_extract, "shapes": cmd_shapes, "demo": cmd_demo, "fit": cmd_fit}
+    try:
+        return commands[args.cmd](args)
+    except UsageError as e:
+        print(f"mi-flexicubes {args.cmd}: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except RuntimeError as e:
+        if "libLLVM" not in str(e):
+            raise
+        print(f"mi-flexicubes {args.cmd}: {e}", file=sys.stderr)  # the variant's backend cannot run
+        return EXIT_USAGE
 
 
 if __name__ == "__main__":

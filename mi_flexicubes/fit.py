@@ -63,12 +63,14 @@ reference's coordinates), ``metrics.json``, ``references/`` (EXR),
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
+import signal
 import sys
+import threading
 import time
-from dataclasses import asdict, dataclass
 
 import drjit as dr
 import mitsuba as mi
@@ -77,84 +79,11 @@ import numpy as np
 from . import render as R
 from .closest_point import point_mesh_distance
 from .extract import vertex_coords
+from .grid import Grid, check_memory
 from .mesh_sdf import inside_scene, is_closed, signed_distance
-from .shape import PARAMS
-
-
-@dataclass
-class FitConfig:
-    """Options of :func:`fit` (the CLI's flags, same names)."""
-
-    res: int = 64
-    iters: int = 1000
-    views: int = 8
-    image_size: int = 128
-    batch: int = 4  #: views rendered per iteration
-    seed: int = 0
-    spp: int = 4
-    spp_grad: int = 1
-    lr_sdf: float = 0.01
-    lr_deform: float = 0.01
-    lr_weights: float = 0.01
-    #: learning rates scaled by 10^(-lr_decay * iteration), the schedule of the
-    #: paper's benchmark code (2e-4: 0.63x at iteration 1000; 0: constant)
-    lr_decay: float = 2e-4
-    w_mask: float = 1.0
-    w_depth: float = 10.0
-    #: the depth term: 'norm', the paper's benchmark code: the per-pixel norm
-    #: of the difference of the surface points, ``sqrt(dt^2 + 1e-8)`` (= |dt|
-    #: along one ray), averaged over all pixels; 'l2', the mean squared depth
-    #: difference over the pixels covered in both
-    depth_loss: str = "norm"
-    #: weight of L_dev (the paper's benchmark: 0.5). With the SDF loss, 4
-    #: left fewer thin triangles at creases; without it, 2 recovered less of
-    #: featuretype's surface (docs/reconstruction.md)
-    w_dev: float = 0.5
-    w_sign_start: float = 0.2
-    w_sign_end: float = 0.01
-    w_weights: float = 0.1  #: weight of the mean |raw alpha, beta| (the paper's benchmark: 0.1)
-    w_sdf: float = 0.0  #: SDF loss weight (0 = off; the paper's benchmark: 2000)
-    #: what the SDF loss compares with the reference's SDF: 'grid', the
-    #: trilinearly interpolated grid SDF at 20k points per iteration; 'mesh',
-    #: the signed distance to the extracted (training) mesh, as the paper's
-    #: benchmark code does, at ``sdf_samples`` points
-    sdf_loss: str = "grid"
-    sdf_samples: int = 1000  #: SDF-loss points per iteration with sdf_loss 'mesh' (half uniform, half near the surface)
-    #: with sdf_loss 'grid': the grid SDF is fitted to this multiple of the
-    #: reference's signed distance (the loss is measured in distance units,
-    #: so ``w_sdf`` keeps its meaning); 1 fits the distance itself. 4 left
-    #: fewer thin triangles at creases than 1 (near the surface, fits without
-    #: the SDF loss end 2.8 to 3.5 times as steep as the distance;
-    #: docs/reconstruction.md)
-    sdf_scale: float = 4.0
-    init: str = "sphere"
-    checkpoint_every: int = 100
-    snapshot_every: int = 50
-    depth: bool = True
-    rig: str = ""  #: camera rig JSON ('' = scenes/rig.json)
-    #: iterations at which the grid is refined adaptively (an octree, see
-    #: :mod:`mi_flexicubes.octree`): the surface cells with the largest running
-    #: image-loss gradient are split
-    refine_at: tuple = ()
-    refine_fraction: float = 0.3  #: share of the surface cells split each time
-    refine_window: int = 20  #: iterations of image-loss gradient averaged before each refinement
-    #: also write DIR/tets.msh: a tetrahedral mesh of the final shape's inside
-    #: (inference mode, repaired by ``untangle()``), in the reference's coordinates
-    tets: bool = False
-    #: the final outputs (meshes, renders, metrics, tets) without bubbles:
-    #: single grid vertices whose six neighbours all have the other sign take
-    #: their sign (:mod:`mi_flexicubes.bubbles`; uniform grid only)
-    drop_bubbles: bool = False
-
-
-#: the accepted values of ``FitConfig.depth_loss`` and ``FitConfig.sdf_loss``
-#: (the first is the default)
-DEPTH_LOSSES = ("norm", "l2")
-SDF_LOSSES = ("grid", "mesh")
-
-#: options that act only on the outputs written at the end, not on the
-#: optimisation: a finished run resumed with other values writes them again
-OUTPUT_OPTIONS = ("tets", "drop_bubbles")
+from .recon.config import (DEPTH_LOSSES, OUTPUT_OPTIONS, SDF_LOSSES, ConfigError, FitConfig,  # noqa: F401
+                            as_dict, validate)
+from .shape import PARAMS, EmptySurfaceError
 
 
 class RunError(ValueError):
@@ -227,16 +156,31 @@ def load_image_folder(path: str, size: int | None = None):
         fov = float(meta["fov"])
     except (ValueError, KeyError, TypeError) as e:
         raise RunError(f"reference: {cam} is not valid (need 'fov' and 'views'): {e}") from None
-    if not views:
+    if not (np.isfinite(fov) and 0.0 < fov < 180.0):
+        raise RunError(f"reference: {cam}: fov: expected the horizontal field of view in degrees, in (0, 180), "
+                       f"got {meta['fov']!r}")
+    if not isinstance(views, list) or not views:
         raise RunError(f"reference: {cam} lists no views")
     poses, masks, depths = [], [], []
     for i, v in enumerate(views):
-        if "to_world" not in v or "mask" not in v:
+        if not isinstance(v, dict) or "to_world" not in v or "mask" not in v:
             raise RunError(f"reference: view {i} of {cam} needs 'mask' and 'to_world'")
-        T = np.asarray(v["to_world"], np.float64)
+        try:
+            T = np.asarray(v["to_world"], np.float64)
+        except (TypeError, ValueError):
+            T = np.zeros(0)
         if T.shape != (4, 4):
-            raise RunError(f"reference: view {i}: to_world must be 4x4, got shape {T.shape}")
-        img = R.read_exr(os.path.join(path, v["mask"]))
+            raise RunError(f"reference: view {i}: to_world must be a 4x4 matrix, got {v['to_world']!r:.60}")
+        problem = rigid_transform_problem(T)
+        if problem:
+            raise RunError(f"reference: view {i}: to_world is not a rigid camera-to-world transform: {problem}")
+        mask_path = os.path.join(path, str(v["mask"]))
+        if not os.path.isfile(mask_path):
+            raise RunError(f"reference: view {i}: mask file {v['mask']!r} not found in {path}")
+        try:
+            img = R.read_exr(mask_path)
+        except ValueError as e:
+            raise RunError(f"reference: view {i}: {e}") from None
         m = next(iter(img.values()))
         if masks and m.shape != masks[0].shape:
             raise RunError(f"reference: view {i} ({v['mask']}) is {m.shape[1]}x{m.shape[0]}, "
@@ -246,13 +190,65 @@ def load_image_folder(path: str, size: int | None = None):
         poses.append(T)
         masks.append(m.astype(np.float32))
         if "depth" in v:
-            d = next(iter(R.read_exr(os.path.join(path, v["depth"])).values()))
+            depth_path = os.path.join(path, str(v["depth"]))
+            if not os.path.isfile(depth_path):
+                raise RunError(f"reference: view {i}: depth file {v['depth']!r} not found in {path}")
+            try:
+                d = next(iter(R.read_exr(depth_path).values()))
+            except ValueError as e:
+                raise RunError(f"reference: view {i}: {e}") from None
             if d.shape != m.shape:
                 raise RunError(f"reference: view {i}: depth {d.shape} and mask {m.shape} differ in size")
             depths.append(d.astype(np.float32))
     if depths and len(depths) != len(masks):
         raise RunError("reference: give depth for every view or for none")
     return fov, poses, np.stack(masks), (np.stack(depths) if depths else None)
+
+
+def rigid_transform_problem(T) -> str:
+    """What keeps the 4x4 matrix ``T`` from being a rigid transform (finite,
+    last row 0 0 0 1, an orthonormal rotation with determinant +1), or ''."""
+    T = np.asarray(T, np.float64)
+    if not np.all(np.isfinite(T)):
+        return "it holds NaN or Inf"
+    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6):
+        return f"its last row is {T[3].tolist()}, expected [0, 0, 0, 1]"
+    Rm = T[:3, :3]
+    if not np.allclose(Rm.T @ Rm, np.eye(3), atol=1e-3):
+        return "its 3x3 part is not a rotation (columns not orthonormal: scaled, sheared or singular)"
+    if np.linalg.det(Rm) < 0:
+        return "its 3x3 part is a reflection (determinant -1)"
+    return ""
+
+
+def check_views(poses, fov, masks, where: str, box=((-1, -1, -1), (1, 1, 1)), tolerance=0.02) -> None:
+    """RunError unless every view's mask has an inside pixel and the rays of
+    its inside pixels pass through the grid's ``box`` (at most ``tolerance``
+    of them missing it): otherwise the object is outside the box, or the
+    poses follow another axis convention than Mitsuba's (camera looking
+    along its local +z, +y up)."""
+    lo, hi = np.asarray(box[0], np.float64), np.asarray(box[1], np.float64)
+    size = masks.shape[1]
+    for i, (T, m) in enumerate(zip(poses, masks)):
+        inside = np.asarray(m).reshape(-1) > 0.5
+        if not inside.any():
+            raise RunError(f"reference: view {i} of {where}: the mask is empty (no pixel above 0.5)")
+        sensor = mi.load_dict(R.sensor_dict(T, size, fov))
+        ray = R.pixel_rays(sensor)
+        o = np.stack([np.asarray(c.numpy(), np.float64) for c in (ray.o.x, ray.o.y, ray.o.z)], 1)[inside]
+        d = np.stack([np.asarray(c.numpy(), np.float64) for c in (ray.d.x, ray.d.y, ray.d.z)], 1)[inside]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t0, t1 = (lo - o) / d, (hi - o) / d
+        t_near = np.nanmax(np.minimum(t0, t1), axis=1)
+        t_far = np.nanmin(np.maximum(t0, t1), axis=1)
+        miss = ~((t_far >= np.maximum(t_near, 0.0)) & (t_far > 0))
+        if miss.mean() > tolerance:
+            behind = float(np.dot(np.asarray(T)[:3, 2], (lo + hi) / 2 - np.asarray(T)[:3, 3])) <= 0
+            hint = (" the box is behind the camera: cameras.json uses Mitsuba's convention (the camera "
+                    "looks along its local +z); an OpenGL/Blender pose looks down -z"
+                    if behind else " the object is not inside the grid's box [-1, 1]^3 as seen from this camera")
+            raise RunError(f"reference: view {i} of {where}: {100 * miss.mean():.0f} % of the mask's pixels "
+                           f"look past the grid's box;{hint}")
 
 
 def render_references(vertices, faces, poses, size, fov, out_dir, spp=64):
@@ -267,6 +263,7 @@ def render_references(vertices, faces, poses, size, fov, out_dir, spp=64):
         R.write_exr(os.path.join(out_dir, f"view_{i:03d}.exr"), {"mask": m, "depth": dep}, size)
         masks.append(m)
         depths.append(dep)
+        poll_interrupt()
     return np.stack(masks).astype(np.float32), np.stack(depths).astype(np.float32)
 
 
@@ -356,6 +353,62 @@ class Progress:
         self.stream.flush()
 
 
+_SIGINT = {"pending": False}
+
+
+def _on_sigint(signum, frame):
+    if _SIGINT["pending"]:  # a second Ctrl-C: at once
+        raise KeyboardInterrupt
+    _SIGINT["pending"] = True
+
+
+def poll_interrupt() -> None:
+    """Raise KeyboardInterrupt here if SIGINT arrived since the last call
+    (inside :func:`deferred_interrupts`)."""
+    if _SIGINT["pending"]:
+        _SIGINT["pending"] = False
+        raise KeyboardInterrupt("interrupted")
+
+
+@contextlib.contextmanager
+def deferred_interrupts():
+    """Within: SIGINT is remembered and raised as KeyboardInterrupt at the
+    next safe point (:func:`poll_interrupt`: between reference views at
+    start-up, between iterations), never inside a renderer's callback where
+    it could be lost; a second SIGINT interrupts at once."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    _SIGINT["pending"] = False
+    old = signal.signal(signal.SIGINT, _on_sigint)
+    try:
+        yield
+        poll_interrupt()
+    finally:
+        signal.signal(signal.SIGINT, old)
+        _SIGINT["pending"] = False
+
+
+def _checkpoint_iterations(path):
+    """Iterations done by the run whose checkpoint is ``path`` (None if unreadable)."""
+    try:
+        with np.load(path) as ck:
+            return int(ck["iteration"]) + 1
+    except Exception:  # a truncated or foreign file: reported when it is loaded
+        return None
+
+
+def _plugin_message(e: Exception) -> str:
+    """The one line of an error raised inside the shape plugin's constructor
+    (Mitsuba passes it on inside a longer message)."""
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+    for ln in reversed(lines):
+        for kind in ("ValueError: ", "MemoryError: ", "RuntimeError: "):
+            if kind in ln:
+                return ln.split(kind, 1)[1]
+    return lines[-1] if lines else type(e).__name__
+
+
 def _atomic_savez(path, **arrays):
     tmp = path + ".tmp.npz"
     np.savez(tmp, **arrays)
@@ -373,38 +426,13 @@ class Reconstruction:
     """One reconstruction run (see the module docstring). Use :func:`fit`."""
 
     def __init__(self, reference: str, out: str, cfg: FitConfig, resume: bool = False):
+        try:
+            cfg = validate(cfg)
+        except ConfigError as e:
+            raise RunError(str(e)) from e
         self.cfg, self.out, self.reference = cfg, out, reference
-        if any(int(r) < 1 or int(r) >= cfg.iters for r in cfg.refine_at):
-            raise RunError(f"refine_at: expected iterations in [1, {cfg.iters}), got {list(cfg.refine_at)}")
-        if not 0.0 < cfg.refine_fraction <= 1.0:
-            raise RunError(f"refine_fraction: expected a number in (0, 1], got {cfg.refine_fraction}")
-        # finite numbers with a lower bound: (options, what is expected, whether 0 is allowed)
-        for names, what, zero_ok in (
-                (("w_mask", "w_depth", "w_dev", "w_sign_start", "w_sign_end", "w_weights", "w_sdf"),
-                 "a weight >= 0", True),
-                (("lr_sdf", "lr_deform", "lr_weights"), "a learning rate > 0", False),
-                (("lr_decay",), "a number >= 0", True), (("sdf_scale",), "a number > 0", False)):
-            for name in names:
-                x = getattr(cfg, name)
-                if not (isinstance(x, (int, float)) and np.isfinite(x) and (x >= 0 if zero_ok else x > 0)):
-                    raise RunError(f"{name}: expected {what}, got {x!r}")
         if cfg.w_sdf > 0 and os.path.isdir(reference):
             raise RunError("w_sdf: the SDF loss needs a reference mesh, not images")
-        for name, accepted in (("depth_loss", DEPTH_LOSSES), ("sdf_loss", SDF_LOSSES)):
-            if getattr(cfg, name) not in accepted:
-                raise RunError(f"{name}: expected one of {', '.join(map(repr, accepted))}, "
-                               f"got {getattr(cfg, name)!r}")
-        if not (isinstance(cfg.sdf_samples, int) and 2 <= cfg.sdf_samples <= 30000):
-            raise RunError(f"sdf_samples: expected an integer in [2, 30000], got {cfg.sdf_samples!r}")
-        if cfg.sdf_loss == "mesh" and cfg.sdf_scale != FitConfig.sdf_scale:
-            raise RunError("sdf_scale: applies to the grid SDF loss (sdf_loss 'grid'); the mesh SDF loss "
-                           "compares distances to the extracted mesh")
-        if cfg.drop_bubbles and cfg.refine_at:
-            raise RunError("drop_bubbles: needs the uniform grid (six axis neighbours per vertex); on the "
-                           "octree of --refine-at it is not implemented")
-        if cfg.tets and cfg.refine_at:
-            raise RunError("tets: tetrahedral output needs the uniform grid; on the octree of --refine-at "
-                           "it is not implemented")
         self._check_out(resume)
         try:
             self._start(resume)
@@ -417,6 +445,13 @@ class Reconstruction:
 
     def _start(self, resume):
         cfg, reference, out = self.cfg, self.reference, self.out
+        # the run's identity first: a start-up that is killed leaves a folder
+        # that the same command (or --resume) takes up again
+        self._write_run_json()
+        try:
+            check_memory(Grid.create(cfg.res), training=True, optimizer=True)
+        except (ValueError, MemoryError) as e:
+            raise RunError(str(e)) from None
         rig = R.load_rig(cfg.rig or None)
         self.ref_mesh = None
         self.closed = False
@@ -426,6 +461,7 @@ class Reconstruction:
             self.size = masks.shape[1]
             self.ref_mask, self.ref_depth = masks, depths
             self.scale, self.center = 1.0, np.zeros(3)
+            check_views(poses, fov, masks, reference)
         else:
             v, f, self.scale, self.center = load_reference_mesh(reference)
             self.ref_mesh = (v, f)
@@ -444,10 +480,11 @@ class Reconstruction:
         if not cfg.depth:
             self.ref_depth = None
         shape = {"type": "flexicubes", "resolution": cfg.res, "init": cfg.init, "training": True}
-        self.scene = mi.load_dict(R.mask_scene_dict(shape, self.poses, self.size, self.fov))
+        try:
+            self.scene = mi.load_dict(R.mask_scene_dict(shape, self.poses, self.size, self.fov))
+        except (ValueError, RuntimeError) as e:
+            raise RunError(_plugin_message(e)) from None
         self.shape = self.scene.shapes()[0]
-        self.shape.adapter.detach = True
-        self.shape.extract()
         self.keys = [f"object.{k}" for k in PARAMS]
         self._new_optimizer()
         self.err_acc = None
@@ -459,9 +496,16 @@ class Reconstruction:
             self._load_checkpoint()
         self._write_run_json()
 
+    def frame(self) -> dict:
+        """How the fit's grid frame maps to the reference's coordinates:
+        ``x_reference = x_grid / scale + center`` (an image folder: identity)."""
+        return {"scale": float(self.scale), "center": [float(c) for c in self.center],
+                "box": [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]],
+                "to_reference": "x_reference = x_grid / scale + center"}
+
     # ---- output folder guard
     def _run_id(self):
-        cfg = asdict(self.cfg)
+        cfg = as_dict(self.cfg)
         cfg.pop("iters")
         for k in OUTPUT_OPTIONS:
             cfg.pop(k)
@@ -486,9 +530,20 @@ class Reconstruction:
             if old != new:
                 raise RunError(f"out: {self.out} holds another run ({_run_difference(old, new)}); "
                                "choose another folder (nothing was changed)")
-            if not resume:
+            if not os.path.isfile(self._ckpt()):
+                # this run never reached its first checkpoint (its start-up
+                # was interrupted): nothing to keep, start it again
+                self._fresh_created = False
+                self._discard_out()
+            elif not resume:
                 raise RunError(f"out: {self.out} already holds this run; pass --resume to continue it "
                                "or choose another folder (nothing was changed)")
+            else:
+                done = _checkpoint_iterations(self._ckpt())
+                if done is not None and done > self.cfg.iters:
+                    raise RunError(f"iters: the run in {self.out} has done {done} iterations; set it to "
+                                   f"{done} or more to continue or rewrite it, or choose another folder "
+                                   "(nothing was changed)")
         elif os.path.isdir(self.out) and os.listdir(self.out):
             raise RunError(f"out: {self.out} is not empty and holds no run of mi-flexicubes; "
                            "choose an empty or new folder (nothing was changed)")
@@ -507,14 +562,19 @@ class Reconstruction:
             shutil.rmtree(path, ignore_errors=True) if os.path.isdir(path) else os.remove(path)
 
     def _write_run_json(self):
-        _atomic_json(os.path.join(self.out, "run.json"), {"run": self._run_id()})
+        data = {"run": self._run_id()}
+        if hasattr(self, "scale"):
+            data["frame"] = self.frame()
+        _atomic_json(os.path.join(self.out, "run.json"), data)
 
     # ---- checkpoints
     def _ckpt(self):
         return os.path.join(self.out, "checkpoint.npz")
 
     def save_checkpoint(self, it):
-        arrays = {"iteration": np.int64(it), "history": np.asarray(self.history, np.float64).reshape(-1, 7)}
+        arrays = {"iteration": np.int64(it), "history": np.asarray(self.history, np.float64).reshape(-1, 7),
+                  # x_reference = x_grid / frame_scale + frame_center
+                  "frame_scale": np.float64(self.scale), "frame_center": np.asarray(self.center, np.float64)}
         for k in self.keys:
             value, promoted, lr, (t, m, v, vmax) = self.opt.state[k]
             name = k.split(".", 1)[1]
@@ -563,27 +623,46 @@ class Reconstruction:
             self.opt.state[k] = (value, promoted, lr, (type(t)(ck[f"t_{name}"]), mi.Float(ck[f"m_{name}"]),
                                                        mi.Float(ck[f"v_{name}"]), vmax))
         self.start = int(ck["iteration"]) + 1
+        if self.start > self.cfg.iters:
+            raise RunError(f"iters: the run in {self.out} has done {self.start} iterations; set it to "
+                           f"{self.start} or more to continue or rewrite it, or choose another folder "
+                           "(nothing was changed)")
         self.history = [list(r) for r in ck["history"]]
         if "snapshots" in ck:
             self.snapshots = list(zip(ck["snapshot_iters"].tolist(), list(ck["snapshots"])))
 
     # ---- one iteration
-    def step(self, it):
+    def step(self, it, timer=None):
+        """One iteration: extraction, ``batch`` random views rendered, one
+        backward pass of the summed loss through the shape's parameters (as
+        a Mitsuba user's loop does), one Adam step. Returns the loss.
+
+        ``timer``, if given, is called as ``timer(phase)`` at the end of each
+        phase ('extraction', 'render', 'backward', 'step') after the device
+        finished it (for measurements: it synchronises)."""
         cfg = self.cfg
+
+        def mark(phase):
+            if timer is not None:
+                dr.eval()
+                dr.sync_thread()
+                timer(phase)
+
         if cfg.lr_decay:
             self._set_learning_rates(10.0 ** (-cfg.lr_decay * it))
         self.params.update(self.opt)  # re-extracts the mesh (training split), one BVH rebuild
-        result = self.shape.result
-        vb = self.shape.adapter.leaf  # detached, grad-enabled vertex buffer the renders use
+        mark("extraction")
+        vb = self.shape.vertex_buffer()  # differentiable in the parameters; the renders use it
         rng = np.random.default_rng([cfg.seed, it])
         views = rng.choice(len(self.poses), size=min(cfg.batch, len(self.poses)), replace=False)
         l_mask = l_depth = 0.0
-        for j, view in enumerate(views):
+        image_loss = mi.Float(0.0)
+        for view in views:
             seed = int(rng.integers(0, 2**31 - 1))
             m = R.render_mask(self.scene, int(view), self.render_params, spp=cfg.spp, spp_grad=cfg.spp_grad,
                               seed=seed)
             lm = dr.mean(dr.abs(m.array - self.ref_mask_t[view]))
-            loss_v = cfg.w_mask * lm / len(views)
+            image_loss = image_loss + cfg.w_mask * lm / len(views)
             if self.ref_depth_t is not None:
                 d, hit = R.render_depth(self.scene, int(view), vb)
                 ref = self.ref_depth_t[view]
@@ -595,22 +674,24 @@ class Reconstruction:
                     # the pixels outside ``both`` add constants (no gradient)
                     # in the paper's form; they are left out of the value
                     ld = dr.sum(dr.select(both, dr.sqrt(dr.square(d - ref) + 1e-8), 0.0)) / dr.width(d)
-                loss_v = loss_v + cfg.w_depth * ld / len(views)
+                image_loss = image_loss + cfg.w_depth * ld / len(views)
                 l_depth += float(ld[0]) / len(views)
-            # a view may carry no gradient (zero weights, nothing visible)
-            dr.backward(loss_v, flags=dr.ADFlag.Default | dr.ADFlag.AllowNoGrad)
             l_mask += float(lm[0]) / len(views)
-        g = dr.detach(dr.grad(vb))
-        i = dr.arange(mi.UInt32, result.num_vertices) * 3
-        g_v = mi.Vector3f(*[dr.gather(mi.Float, g, i + a) for a in range(3)])
-        surrogate = dr.sum(dr.dot(mi.Vector3f(result.vertices), g_v))
+        mark("render")
         sdf = self.opt["object.sdf"]
         octree = self.shape.octree
+        tracking = self._tracking(it)
+        if tracking:
+            # the image loss's gradient at the SDF, averaged for the next refinement
+            dr.backward(image_loss, flags=dr.ADFlag.Default | dr.ADFlag.AllowNoGrad)
+            g_sdf = np.abs(np.asarray(dr.grad(sdf).numpy()))
+            self.err_acc = g_sdf if self.err_acc is None or len(self.err_acc) != len(g_sdf) else self.err_acc + g_sdf
         # per-iteration scalars and sizes enter kernels as opaque values, or
         # every iteration would compile new kernels
         w_sign = dr.opaque(mi.Float, cfg.w_sign_start - (cfg.w_sign_start - cfg.w_sign_end)
                            * min(1.0, 4.0 * it / max(cfg.iters, 1)))
-        l_dev = dr.sum(result.l_dev) / dr.opaque(mi.Float, max(dr.width(result.l_dev), 1))
+        l_dev_all = self.shape.l_dev  # read after any backward pass above (each one re-arms it)
+        l_dev = dr.sum(l_dev_all) / dr.opaque(mi.Float, max(dr.width(l_dev_all), 1))
         # the octree's constrained SDF, once for the sign regulariser and the SDF loss
         s_c = None if octree is None else octree.constrained(sdf)[0]
         l_sign = sign_regularizer(self.shape.fc, sdf, octree, s_c)
@@ -619,18 +700,13 @@ class Reconstruction:
         reg = cfg.w_dev * l_dev + w_sign * l_sign + cfg.w_weights * l_w
         l_sdf = 0.0
         if cfg.w_sdf > 0:
-            ls = self._sdf_loss(rng, result, sdf, octree, s_c)
+            ls = self._sdf_loss(rng, sdf, octree, s_c)
             reg = reg + cfg.w_sdf * ls
             l_sdf = float(ls[0])
-        if self._tracking(it):
-            # the image loss's gradient at the SDF, averaged for the next refinement
-            dr.backward(surrogate, flags=dr.ADFlag.ClearInterior | dr.ADFlag.AllowNoGrad)
-            g_sdf = np.abs(np.asarray(dr.grad(sdf).numpy()))
-            self.err_acc = g_sdf if self.err_acc is None or len(self.err_acc) != len(g_sdf) else self.err_acc + g_sdf
-            dr.backward(reg)
-        else:
-            dr.backward(surrogate + reg)
+        dr.backward(reg if tracking else image_loss + reg, flags=dr.ADFlag.Default | dr.ADFlag.AllowNoGrad)
+        mark("backward")
         self.opt.step()
+        mark("step")
         total = l_mask * cfg.w_mask + l_depth * cfg.w_depth + float(reg[0])
         self.history.append([it, total, l_mask, l_depth, float(l_dev[0]), float(l_sign[0]), l_sdf])
         return total
@@ -691,7 +767,7 @@ class Reconstruction:
         return sum((dr.gather(mi.Float, w, idx) * dr.gather(mi.Float, s, dr.gather(mi.UInt32, c, idx))
                     for c, w in zip(corners, weights)), mi.Float(0))
 
-    def _sdf_loss(self, rng, result, sdf, octree, s_c):
+    def _sdf_loss(self, rng, sdf, octree, s_c):
         """Mean squared difference of the predicted and the reference SDF at
         random points of the pool (see :meth:`_sdf_points`); with the grid SDF,
         of ``s / sdf_scale`` and the reference."""
@@ -703,7 +779,7 @@ class Reconstruction:
                                    half + rng.choice(len(self.sdf_pts) - half, size=cfg.sdf_samples - k,
                                                      replace=False)])
             p = mi.Point3f(*self.sdf_pts[pick].T.astype(np.float32))
-            d = point_mesh_distance(result.vertices, result.faces, p)
+            d = point_mesh_distance(self.shape.differentiable_vertices(), self.shape.result.faces, p)
             pred = dr.select(inside_scene(self.scene, p), -d, d)
         else:
             pick = rng.choice(len(self.sdf_pts), size=min(20000, len(self.sdf_pts)), replace=False)
@@ -744,6 +820,7 @@ class Reconstruction:
         cfg = self.cfg
         bar = Progress(cfg.iters, self.start) if progress else None
         for it in range(self.start, cfg.iters):
+            poll_interrupt()
             if it in cfg.refine_at:
                 n_split = self.refine()
                 if progress:
@@ -751,9 +828,7 @@ class Reconstruction:
                           f"cells; the octree has {self.shape.octree.n_leaves} leaves", file=sys.stderr, flush=True)
             try:
                 loss = self.step(it)
-            except RuntimeError as e:
-                if "surface is empty" not in str(e):
-                    raise
+            except EmptySurfaceError:
                 kept = os.path.isfile(self._ckpt())
                 raise RunError(f"the surface vanished at iteration {it} (the SDF has no sign change left); "
                                + ("the last checkpoint is kept; " if kept else "")
@@ -782,7 +857,8 @@ class Reconstruction:
     def _set_mesh(self, training: bool, sdf=None):
         """Extract with the given split (from ``sdf`` where given, else the
         shape's own) and rebuild the scene around it."""
-        res = self.shape.extract(training=training, sdf=sdf)
+        with dr.suspend_grad():
+            res = self.shape.extract(training=training, sdf=sdf)
         self.shape.adapter.commit(self.params, "object.vertex_positions")
         return res
 
@@ -813,7 +889,7 @@ class Reconstruction:
         report = {"iterations": self.cfg.iters, "history_columns": ["iteration", "loss", "mask", "depth",
                                                                      "l_dev", "sign", "sdf"],
                   "final_losses": self.history[-1] if self.history else None,
-                  "faces": int(len(f)), "vertices": int(len(v)), "config": asdict(self.cfg)}
+                  "faces": int(len(f)), "vertices": int(len(v)), "config": as_dict(self.cfg)}
         if self.ref_mesh is not None:
             from .metrics import mesh_metrics
 
@@ -822,6 +898,13 @@ class Reconstruction:
             report["metrics"] = mesh_metrics(vn, f, rv, rf) if len(f) else None
             report["reference_closed"] = self.closed
         report["mask_iou"] = iou
+        report["frame"] = self.frame()
+        # a fit this far from the training views is no result: the inputs are
+        # wrong (poses, masks) or the optimisation diverged
+        report["converged"] = bool(iou >= self.cfg.min_iou)
+        if not report["converged"]:
+            report["warning"] = (f"mask IoU {iou:.3f} on the training views is below min_iou "
+                                 f"{self.cfg.min_iou}: check the camera poses and masks")
         if self.cfg.drop_bubbles:
             from .bubbles import count_bubbles
 
@@ -881,5 +964,6 @@ def _write_png(path, gray):
 def fit(reference: str, out: str, cfg: FitConfig | None = None, resume: bool = False,
         stop_after: int | None = None, progress: bool = True) -> dict:
     """Run (or resume) a reconstruction; returns the metrics report."""
-    rec = Reconstruction(reference, out, cfg or FitConfig(), resume=resume)
-    return rec.run(stop_after=stop_after, progress=progress)
+    with deferred_interrupts():
+        rec = Reconstruction(reference, out, cfg or FitConfig(), resume=resume)
+        return rec.run(stop_after=stop_after, progress=progress)

@@ -14,7 +14,7 @@ formula from the differentiable vertex buffer:
     s = o - v_0,\ e_1 = v_1 - v_0,\ e_2 = v_2 - v_0,
 
 whose derivative is exact inside the silhouette; the silhouette itself is the
-mask's business. The camera rig is defined in ``scenes/rig.json``.
+mask's business. The default camera rig is the bundled ``resources/rig.json``.
 """
 
 from __future__ import annotations
@@ -26,11 +26,13 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-RIG_PATH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes", "rig.json")
+from . import resources
+
+RIG_PATH = resources.rig()
 
 
 def load_rig(path: str | None = None) -> dict:
-    """The camera rig description (``scenes/rig.json`` by default)."""
+    """The camera rig description (the bundled ``resources/rig.json`` by default)."""
     path = path or RIG_PATH
     if not os.path.isfile(path):
         raise ValueError(f"rig: camera rig file {path} not found")
@@ -67,6 +69,16 @@ def sensor_dict(to_world, size: int, fov: float) -> dict:
                      "rfilter": {"type": "box"}, "sample_border": True}}
 
 
+def mask_integrator(sppp: int = 1) -> dict:
+    """``prb_projective`` settings for mask (silhouette) losses: camera rays
+    only (``max_depth`` 1), projective sampling of the primarily visible
+    silhouettes (``sppp`` per pixel), no sampling of interior or indirect
+    discontinuities (``sppi = sppc = 0``: a black object on a constant
+    environment has none). Many times faster than the defaults
+    (docs/benchmarks.md, "The plugin in a Mitsuba user's loop")."""
+    return {"type": "prb_projective", "max_depth": 1, "sppi": 0, "sppc": 0, "sppp": int(sppp), "guiding": "none"}
+
+
 def mask_scene_dict(shape, views, size: int, fov: float, sppp: int = 1) -> dict:
     """A scene rendering ``1 - mask`` of ``shape`` (a plugin dict or a loaded
     ``mi.Mesh``) from each view (one sensor each)."""
@@ -77,8 +89,7 @@ def mask_scene_dict(shape, views, size: int, fov: float, sppp: int = 1) -> dict:
         shape.set_bsdf(mi.load_dict(black))
         obj = shape
     d = {"type": "scene",
-         "integrator": {"type": "prb_projective", "max_depth": 1, "sppi": 0, "sppc": 0, "sppp": int(sppp),
-                        "guiding": "none"},
+         "integrator": mask_integrator(sppp),
          "env": {"type": "constant", "radiance": {"type": "rgb", "value": 1.0}},
          "object": obj}
     for i, T in enumerate(views):
@@ -160,18 +171,22 @@ def write_exr(path: str, channels: dict, size: int) -> None:
 
 
 def read_exr(path: str) -> dict:
-    """Channels of an EXR (or PNG, as 'Y'/'R'...) as float32 (H, W) arrays."""
+    """Channels of an EXR (or PNG, JPEG, ..., as 'Y'/'R'...) as float32 (H, W)
+    arrays. Integer images are scaled by their component format's range
+    (8-bit: / 255, 16-bit: / 65535, 32-bit: / (2^32 - 1)), whatever their
+    values, so 1 is full intensity; float images are returned as stored."""
     try:
         bmp = mi.Bitmap(path)
     except Exception as e:  # Mitsuba raises RuntimeError for unreadable files
         raise ValueError(f"image: cannot read {path}: {e}") from None
-    arr = np.asarray(bmp, dtype=np.float32)
+    full = {mi.Struct.Type.UInt8: 255.0, mi.Struct.Type.UInt16: 65535.0,
+            mi.Struct.Type.UInt32: 4294967295.0}.get(bmp.component_format())
+    arr = np.asarray(bmp, dtype=np.float64 if full else np.float32)
+    if full:
+        arr = (arr / full).astype(np.float32)
     if arr.ndim == 2:
         arr = arr[..., None]
     names = [f.name for f in bmp.struct_()]
     if len(names) != arr.shape[-1]:
         names = [f"c{i}" for i in range(arr.shape[-1])]
-    out = {n: arr[..., i] for i, n in enumerate(names)}
-    if path.lower().endswith((".png", ".jpg", ".jpeg")) and arr.max() > 1.0:
-        out = {k: v / 255.0 for k, v in out.items()}
-    return out
+    return {n: arr[..., i] for i, n in enumerate(names)}

@@ -1,30 +1,68 @@
-"""FlexiCubes as a differentiable Mitsuba shape: ``<shape type="flexicubes">``.
+r"""FlexiCubes as a differentiable Mitsuba shape: ``<shape type="flexicubes">``.
 
 The shape is a ``mi.Mesh`` whose triangles are re-extracted from its
-FlexiCubes parameters whenever they change. Registered (for the active
-variant) by :func:`mi_flexicubes.select_variant` or on importing the package
-with a variant set.
+FlexiCubes parameters whenever they change. The plugin is registered for
+every JIT AD variant (``llvm_ad_*``, ``cuda_ad_*``) that is set, before or
+after ``import mi_flexicubes``.
 
-Properties:
+.. list-table::
+   :header-rows: 1
 
-=============  ==========  ===================================================
-name           type        meaning
-=============  ==========  ===================================================
-resolution     integer     cubes per axis (default 32)
-bbox_min/max   point       the grid's box (default -1 and 1)
-init           string      ``sphere`` (default, radius 0.6 of the box),
-                           ``random`` (uniform in +-1 cell), a ``.npy``/``.npz``
-                           file with one SDF value per grid vertex (x fastest;
-                           key ``sdf`` in an ``.npz``), or a mesh file
-                           (``.ply``/``.obj``/``.stl``, converted to its SDF)
-training       boolean     4-triangle split (default true); false: 2 triangles
-capacity       integer     initial vertex capacity (default 0: automatic)
-=============  ==========  ===================================================
+   * - property
+     - type
+     - default
+     - meaning
+   * - ``resolution``
+     - integer >= 1
+     - 32
+     - cubes per axis
+   * - ``bbox_min``, ``bbox_max``
+     - point
+     - (-1, -1, -1), (1, 1, 1)
+     - the grid's box
+   * - ``init``
+     - string
+     - ``sphere``
+     - ``sphere`` (radius 0.6 of the half-box), ``random`` (uniform in
+       +-1 cell), a ``.npy``/``.npz`` file with one SDF value per grid
+       vertex (flat, x fastest, or an ``(nx, ny, nz)`` array indexed
+       ``[x, y, z]``; key ``sdf`` in an ``.npz``), or a mesh file
+       (``.ply``/``.obj``/``.stl``, converted to its signed distance)
+   * - ``training``
+     - boolean
+     - true
+     - 4 triangles per quad around a gamma-weighted midpoint
+       (differentiable in gamma); false: 2 triangles along the better
+       diagonal
+   * - ``capacity``
+     - integer >= 0
+     - 0 (automatic)
+     - initial vertex capacity of the padded vertex buffer
 
 Parameters in ``mi.traverse(scene)``: ``<id>.sdf``, ``<id>.alpha``,
 ``<id>.beta``, ``<id>.gamma``, ``<id>.deform`` (raw values, layout of
 :mod:`mi_flexicubes.flexicubes`), all differentiable. ``params.update()``
-re-extracts the mesh; gradients of any rendering loss flow back to them.
+re-extracts the mesh when one of them changed; gradients of any rendering
+loss flow back to them.
+
+**Gradients.** The mesh's vertex buffer is the output of a custom operation
+(:class:`_ExtractOp`) of the five parameters; its adjoint carries a vertex
+gradient through a private copy of the extraction's graph,
+
+.. math::
+    \frac{\partial L}{\partial \theta} =
+    \Big(\frac{\partial v}{\partial \theta}\Big)^{\!\top} \frac{\partial L}{\partial v},
+
+and then *re-arms* the buffer (a new output of the operation, the same
+values and memory). Dr.Jit's ``dr.backward`` deletes the edges it traverses,
+so a graph from the parameters to the vertices could be differentiated only
+once; re-arming makes every backward pass reach the parameters. All the
+usual loops are therefore correct: one ``dr.backward`` per view after
+``mi.render(scene, params, sensor=i)``, one backward of a summed loss, or
+several renders per step. ``shape.l_dev`` (the L_dev regulariser of each
+dual vertex) is a second output of the same operation; read it (and
+:meth:`differentiable_vertices`) after the backward passes that precede its
+use, since each pass re-arms them.
 
 ``shape.refine(mask)`` turns the grid into an adaptive octree
 (:mod:`mi_flexicubes.octree`) with the masked cubes (leaves) split, carries
@@ -37,7 +75,7 @@ that the kernels of ``prb_projective`` are not recompiled for every new vertex
 count; the padding vertices repeat the first vertex and no face uses them.
 Change the parameters through the *scene's* ``mi.traverse`` and
 ``params.update()``: the scene then rebuilds its acceleration structure after
-the mesh changed.
+the mesh changed. docs/mitsuba.md shows the patterns.
 """
 
 from __future__ import annotations
@@ -49,9 +87,17 @@ import mitsuba as mi
 import numpy as np
 
 from .flexicubes import FlexiCubes
+from .mesh import FlexiCubesMesh
 from .octree import Octree
 
 PARAMS = ("sdf", "alpha", "beta", "gamma", "deform")
+
+#: the shape's properties and their defaults (see the module docstring)
+PROPERTIES = ("resolution", "bbox_min", "bbox_max", "init", "training", "capacity")
+
+
+class EmptySurfaceError(RuntimeError):
+    """The FlexiCubes SDF has no sign change: there is no surface to write."""
 
 
 class MeshAdapter:
@@ -63,34 +109,40 @@ class MeshAdapter:
         self.mesh = mesh
         self.capacity = int(capacity)
         self.vertex_count = 0
-        #: write a detached, grad-enabled copy of the vertices (``leaf``)
-        #: instead of the differentiable ones: renderers then accumulate
-        #: their gradient there, and the caller carries it through the
-        #: extraction itself (see :mod:`mi_flexicubes.fit`)
-        self.detach = False
-        self.leaf = None
 
-    def write(self, vertices: mi.Point3f, faces: mi.Vector3u) -> None:
+    def padded(self, vertices: mi.Point3f) -> mi.Float:
+        """The flat padded buffer of ``vertices`` (differentiable), growing
+        the capacity when needed."""
         n = dr.width(vertices)
-        if n == 0 or dr.width(faces) == 0:
-            raise RuntimeError("the FlexiCubes surface is empty: no vertex of the SDF is negative, "
-                               "or none is positive (check the initialisation and the learning rate)")
+        if n == 0:
+            raise EmptySurfaceError("the FlexiCubes surface is empty: no vertex of the SDF is negative, "
+                                    "or none is positive")
         if n > self.capacity:
             self.capacity = max(int(n * self.GROWTH), 64)
         i = dr.arange(mi.UInt32, self.capacity)
         # Local mode: the default adjoint would make n a kernel literal (see extract._gather_var)
         padded = dr.gather(mi.Point3f, vertices, dr.select(i < dr.opaque(mi.UInt32, n), i, 0),
                            mode=dr.ReduceMode.Local)
-        flat = dr.ravel(padded)
-        if self.detach:
-            flat = dr.detach(flat)
-            dr.enable_grad(flat)
-        self.leaf = flat if self.detach else None
+        return dr.ravel(padded)
+
+    def write(self, flat: mi.Float, faces: mi.Vector3u, n: int) -> None:
+        """Write a padded buffer (from :meth:`padded`, for ``n`` vertices) and
+        the faces, and let the mesh update its derived state."""
+        if n == 0 or dr.width(faces) == 0:
+            raise EmptySurfaceError("the FlexiCubes surface is empty: no vertex of the SDF is negative, "
+                                    "or none is positive")
         params = mi.traverse(self.mesh)
         params["vertex_positions"] = flat
         params["faces"] = dr.ravel(faces)
         params.update()
         self.vertex_count = n
+
+    def arm(self, flat: mi.Float) -> None:
+        """Point the mesh at ``flat``, a buffer with the values last written
+        (the same memory; another AD variable), without an update: nothing
+        but the gradients' path changes."""
+        params = mi.traverse(self.mesh)
+        params["vertex_positions"] = flat
 
     def commit(self, scene_params, key: str) -> None:
         """Make the scene rebuild its acceleration structure around the mesh
@@ -104,15 +156,114 @@ class MeshAdapter:
         scene_params.update()
 
 
+class _Link:
+    """The private AD graph of one extraction: detached, grad-enabled copies
+    of the attached parameters, and the padded vertex buffer and ``l_dev``
+    computed from them. :meth:`vjp` differentiates it as often as asked
+    (interior gradients are cleared after each pass, edges kept)."""
+
+    def __init__(self, shape, params: dict, private: dict, flat: mi.Float, l_dev: mi.Float):
+        self.shape, self.params, self.private = shape, params, private
+        self.flat, self.l_dev = flat, l_dev
+        self.buffer = dr.detach(flat)  # the same memory as the mesh's buffer
+        self.l_dev_value = dr.detach(l_dev)
+        self.armed = None  # (buffer, l_dev): the operation's current outputs
+
+    def arm(self, write: bool = True) -> mi.Float:
+        """New outputs of :class:`_ExtractOp` for the current values, written
+        into the mesh (``write``) when this is still the shape's current
+        extraction. Returns the new buffer."""
+        p = self.params
+        self.armed = dr.custom(_ExtractOp, self, p["sdf"], p["alpha"], p["beta"], p["gamma"], p["deform"])
+        if write and self.shape._link is self:
+            self.shape.adapter.arm(self.armed[0])
+        return self.armed[0]
+
+    def vjp(self, g_buffer, g_l_dev) -> dict:
+        """The parameters' gradients for output gradients ``g_buffer``,
+        ``g_l_dev`` (either may be empty or of another width: no gradient)."""
+        with dr.resume_grad():
+            seeds = []
+            for out, g in ((self.flat, g_buffer), (self.l_dev, g_l_dev)):
+                if g is not None and dr.width(g) == dr.width(out) and dr.grad_enabled(out):
+                    dr.set_grad(out, g)
+                    seeds.append(out)
+            if not seeds:
+                return {}
+            dr.enqueue(dr.ADMode.Backward, *seeds)
+            dr.traverse(dr.ADMode.Backward, flags=dr.ADFlag.ClearInterior | dr.ADFlag.AllowNoGrad)
+            for out in seeds:
+                dr.clear_grad(out)
+            grads = {}
+            for k, v in self.private.items():
+                grads[k] = dr.grad(v)
+                dr.clear_grad(v)
+            return grads
+
+
+class _ExtractOp(dr.CustomOp):
+    """``(vertex buffer, l_dev)`` of the shape as a function of its five
+    parameters; see the module docstring ("Gradients")."""
+
+    def eval(self, link, sdf, alpha, beta, gamma, deform):
+        self.link = link
+        return link.buffer, link.l_dev_value
+
+    def backward(self):
+        g_buffer, g_l_dev = self.grad_out()
+        for name, g in self.link.vjp(g_buffer, g_l_dev).items():
+            self.set_grad_in(name, g)
+        self.link.arm()
+
+    def name(self):
+        return "FlexiCubesExtract"
+
+
+def _detached_mesh(m: FlexiCubesMesh) -> FlexiCubesMesh:
+    return FlexiCubesMesh(vertices=dr.detach(m.vertices), faces=m.faces, l_dev=dr.detach(m.l_dev),
+                          features=None, num_dual_vertices=m.num_dual_vertices)
+
+
 def _point(props, name, default):
-    if name in props:
-        v = props.get(name)
-        return tuple(float(x) for x in (v if not hasattr(v, "x") else (v.x, v.y, v.z)))
-    return default
+    if name not in props:
+        return default
+    v = props.get(name)
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        return (float(v),) * 3
+    try:
+        p = tuple(float(x) for x in v)
+    except TypeError:
+        p = ()
+    if len(p) != 3:
+        raise ValueError(f"{name}: expected a point (<point name=\"{name}\" x=\"..\" y=\"..\" z=\"..\"/>), "
+                         f"got {v!r}")
+    return p
+
+
+def _integer(props, name, default, minimum):
+    if name not in props:
+        return default
+    v = props.get(name)
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ValueError(f"{name}: expected an integer (<integer name=\"{name}\" value=\"..\"/>), "
+                         f"got {type(v).__name__} {v!r}")
+    if v < minimum:
+        raise ValueError(f"{name}: expected an integer >= {minimum}, got {v}")
+    return v
+
+
+def _boolean(props, name, default):
+    if name not in props:
+        return default
+    v = props.get(name)
+    if not isinstance(v, bool):
+        raise ValueError(f"{name}: expected a boolean (<boolean name=\"{name}\" value=\"false\"/>), "
+                         f"got {type(v).__name__} {v!r}")
+    return v
 
 
 def initial_sdf(fc: FlexiCubes, init: str) -> np.ndarray:
-    """The initial SDF (numpy, one value per grid vertex) for an ``init`` string."""
+    """The initial SDF (numpy, one value per grid vertex, flat) for an ``init`` string."""
     g = fc.grid
     p = fc.grid_vertices.numpy().T
     center = (g.bbox_min + g.bbox_max) / 2
@@ -126,16 +277,24 @@ def initial_sdf(fc: FlexiCubes, init: str) -> np.ndarray:
         raise ValueError(f"init: expected 'sphere', 'random' or an existing file, got {init!r}")
     ext = os.path.splitext(init)[1].lower()
     if ext in (".npy", ".npz"):
-        arr = np.load(init)
+        from .inputs import as_flat
+
+        try:
+            arr = np.load(init)
+        except Exception as e:  # numpy raises several types for foreign files
+            raise ValueError(f"init: cannot read {init}: {e}") from None
         if ext == ".npz":
             if "sdf" not in arr:
                 raise ValueError(f"init: {init} has no array 'sdf' (keys: {list(arr.keys())})")
             arr = arr["sdf"]
-        arr = np.asarray(arr, np.float32)
-        if arr.size != g.n_vertices:
-            raise ValueError(f"init: {init} holds {arr.size} values, expected {g.n_vertices} "
-                             f"(one per vertex of a {g.res} grid)")
-        return arr.ravel()
+        try:
+            flat = as_flat("init", np.asarray(arr, np.float32), g.n_vertices, 1, g.vertex_shape)
+        except ValueError as e:
+            raise ValueError(f"{e} (in {init}: one value per vertex of a {g.res} grid)") from None
+        out = np.asarray(flat.numpy(), np.float32)
+        if not np.all(np.isfinite(out)):
+            raise ValueError(f"init: {init} holds NaN or Inf")
+        return out
     import trimesh
 
     from .mesh_sdf import signed_distance
@@ -144,8 +303,18 @@ def initial_sdf(fc: FlexiCubes, init: str) -> np.ndarray:
         tm = trimesh.load(init, force="mesh", process=False)
     except Exception as e:  # trimesh raises many types
         raise ValueError(f"init: cannot read mesh {init}: {e}") from None
+    if not isinstance(tm, trimesh.Trimesh) or len(tm.faces) == 0:
+        raise ValueError(f"init: {init} holds no triangles")
     tm.merge_vertices()
     return signed_distance(tm.vertices, tm.faces, p).astype(np.float32)
+
+
+def _check_has_surface(sdf: np.ndarray, res, init: str) -> None:
+    if np.any(sdf < 0) and np.any(sdf >= 0):
+        return
+    where = "outside" if np.all(sdf >= 0) else "inside"
+    raise ValueError(f"resolution: the initial SDF ({init!r}) has no surface on a {res[0]}x{res[1]}x{res[2]} "
+                     f"grid (every grid vertex is {where}); use a finer resolution or another init")
 
 
 _CLASSES: dict = {}
@@ -160,21 +329,34 @@ def shape_class():
             """A ``mi.Mesh`` driven by FlexiCubes parameters (see the module docstring)."""
 
             def __init__(self, props: mi.Properties):
-                res = props.get("resolution", 32)
+                unknown = [k for k in props.keys() if k not in PROPERTIES and not k.startswith("_")
+                           and k not in ("to_world", "id") and not isinstance(props.get(k), mi.Object)]
+                if unknown:
+                    raise ValueError(f"{unknown[0]}: not a property of the flexicubes shape "
+                                     f"(expected {', '.join(PROPERTIES)})")
+                res = _integer(props, "resolution", 32, 1)
                 lo = _point(props, "bbox_min", (-1.0, -1.0, -1.0))
                 hi = _point(props, "bbox_max", (1.0, 1.0, 1.0))
-                self.fc = FlexiCubes(int(res), bbox=(lo, hi))
-                self.training = bool(props.get("training", True))
-                init = str(props.get("init", "sphere"))
+                init = props.get("init", "sphere") if "init" in props else "sphere"
+                if not isinstance(init, str):
+                    raise ValueError(f"init: expected a string (<string name=\"init\" value=\"sphere\"/>), "
+                                     f"got {type(init).__name__} {init!r}")
+                self.training = _boolean(props, "training", True)
+                capacity = _integer(props, "capacity", 0, 0)
+                self.fc = FlexiCubes(res, bbox=(lo, hi))
+                s0 = initial_sdf(self.fc, init)
+                _check_has_surface(s0, self.fc.resolution, init)
                 super().__init__(props.id() or "flexicubes", 3, 1, props, False, False)
                 nc = self.fc.n_cubes
-                self.sdf = mi.Float(initial_sdf(self.fc, init))
+                self.sdf = mi.Float(s0)
                 self.alpha = dr.zeros(mi.Float, 8 * nc)
                 self.beta = dr.zeros(mi.Float, 12 * nc)
                 self.gamma = dr.zeros(mi.Float, nc)
                 self.deform = dr.zeros(mi.Float, 3 * self.fc.n_vertices)
-                self.adapter = MeshAdapter(self, int(props.get("capacity", 0)))
+                self.adapter = MeshAdapter(self, capacity)
+                #: the last extraction (detached: for inspection and outputs)
                 self.result = None
+                self._link = None
                 #: the adaptive octree once refined (None: the uniform grid)
                 self.octree = None
                 self._uniform_tree = None  # cells() of the grid, built when asked
@@ -183,13 +365,51 @@ def shape_class():
             def extract(self, training: bool | None = None, sdf=None):
                 """Re-extract the surface from the current parameters and write
                 it (from ``sdf`` instead of the shape's own SDF where given;
-                the shape's parameters stay as they are)."""
+                the shape's parameters stay as they are). Returns the detached
+                :class:`~mi_flexicubes.mesh.FlexiCubesMesh`."""
                 training = self.training if training is None else training
                 cells = self.fc if self.octree is None else self.octree
-                self.result = cells.extract(self.sdf if sdf is None else sdf, alpha=self.alpha, beta=self.beta,
-                                            gamma=self.gamma, deform=self.deform, training=training)
-                self.adapter.write(self.result.vertices, self.result.faces)
+                params = {k: getattr(self, k) for k in PARAMS}
+                if sdf is not None:
+                    params["sdf"] = sdf
+                attached = [k for k, v in params.items() if dr.grad_enabled(v)]
+                private = {}
+                for k in attached:
+                    private[k] = dr.detach(params[k])
+                    dr.enable_grad(private[k])
+                inputs = {k: private.get(k, dr.detach(v)) for k, v in params.items()}
+                with dr.resume_grad(when=bool(attached)):
+                    res = cells.extract(inputs["sdf"], alpha=inputs["alpha"], beta=inputs["beta"],
+                                        gamma=inputs["gamma"], deform=inputs["deform"], training=training)
+                    flat = self.adapter.padded(res.vertices)
+                self.result = _detached_mesh(res)
+                self._link = None
+                buffer = dr.detach(flat)
+                if attached:
+                    self._link = _Link(self, params, private, flat, res.l_dev)
+                    buffer = self._link.arm(write=False)
+                # written attached: the mesh builds what its silhouette
+                # sampling needs (prb_projective) only for a buffer with gradients
+                self.adapter.write(buffer, res.faces, res.num_vertices)
                 return self.result
+
+            @property
+            def l_dev(self) -> mi.Float:
+                """L_dev of each dual vertex of the last extraction,
+                differentiable in the parameters (see "Gradients")."""
+                return self.result.l_dev if self._link is None else self._link.armed[1]
+
+            def vertex_buffer(self) -> mi.Float:
+                """The mesh's flat, padded vertex buffer, differentiable in
+                the parameters (the one the renders use)."""
+                return self.adapter.padded(self.result.vertices) if self._link is None else self._link.armed[0]
+
+            def differentiable_vertices(self) -> mi.Point3f:
+                """The last extraction's vertices, differentiable in the parameters."""
+                buf = self.vertex_buffer()
+                i = dr.arange(mi.UInt32, self.result.num_vertices) * 3
+                return mi.Point3f(*[dr.gather(mi.Float, buf, i + a, mode=dr.ReduceMode.Local)
+                                    for a in range(3)])
 
             def cells(self):
                 """The shape's cells as an :class:`~mi_flexicubes.octree.Octree`
@@ -230,6 +450,9 @@ def shape_class():
             def parameters_changed(self, keys):
                 if not keys or any(k in PARAMS for k in keys):
                     self.extract()
+                elif set(keys) == {"vertex_positions"} and self._link is not None:
+                    # the buffer was re-armed by a backward pass: same values
+                    return
                 else:
                     super().parameters_changed(keys)
 
@@ -242,14 +465,21 @@ def shape_class():
     return _CLASSES[v]
 
 
-_REGISTERED: set = set()
+def is_jit_ad_variant(variant: str | None) -> bool:
+    """Whether ``variant`` is one the shape runs in (``llvm_ad_*``, ``cuda_ad_*``)."""
+    return bool(variant) and variant.split("_")[0] in ("llvm", "cuda") and "_ad_" in variant
 
 
 def register() -> None:
-    """Register ``flexicubes`` as a shape plugin for the active variant."""
-    v = mi.variant()
-    if v is None or v in _REGISTERED:
+    """Register ``flexicubes`` as a shape plugin for the active variant (if
+    it is a JIT AD variant; again after every switch, see :func:`on_variant_change`)."""
+    if not is_jit_ad_variant(mi.variant()):
         return
     cls = shape_class()
     mi.register_shape("flexicubes", lambda props: cls(props))
-    _REGISTERED.add(v)
+
+
+def on_variant_change(old, new) -> None:
+    """Mitsuba's variant callback (``mi.detail.add_variant_callback``):
+    registers the plugin in the new variant."""
+    register()

@@ -109,7 +109,8 @@ def select_variant(variant: str | None = None) -> str:
         The name of the active variant.
 
     Raises:
-        ValueError: ``variant`` is not a variant of the installed Mitsuba.
+        ValueError: ``variant`` is not a JIT AD variant of the installed
+            Mitsuba, or a CUDA one without a usable CUDA device.
         RuntimeError: an LLVM variant was asked for and libLLVM is missing or
             older than 17 (instead of the process-killing LLVM crash).
     """
@@ -122,12 +123,17 @@ def select_variant(variant: str | None = None) -> str:
         import drjit as dr
 
         variant = "cuda_ad_rgb" if dr.has_backend(dr.JitBackend.CUDA) else "llvm_ad_rgb"
-    if variant not in mi.variants():
-        raise ValueError(
-            f"variant: expected one of {sorted(mi.variants())}, got {variant!r}"
-        )
+    usable = sorted(v for v in mi.variants() if v.split("_")[0] in ("llvm", "cuda") and "_ad_" in v)
+    if variant not in usable:
+        raise ValueError(f"variant: expected a JIT AD variant, one of {', '.join(usable)}; got {variant!r}")
     if variant.startswith("llvm"):
         check_llvm()
+    if variant.startswith("cuda"):
+        import drjit as dr
+
+        if not dr.has_backend(dr.JitBackend.CUDA):
+            raise ValueError(f"variant: {variant!r} needs a CUDA device and driver, and none is usable here; "
+                             "use an llvm_ad_* variant")
     if mi.variant() != variant:
         mi.set_variant(variant)
     from .shape import register

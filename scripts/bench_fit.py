@@ -46,7 +46,10 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _bench_meshes import BUNDLED, SHARED, mesh_path  # noqa: E402
+from _bench_meshes import SHARED, mesh_path  # noqa: E402
+
+from mi_flexicubes import resources  # noqa: E402
+
 PAPER = dict(cd=4.87e-5, f1=0.70, ecd=0.71e-2, ef1=0.43, sa_lt_10deg_pct=1.97)
 
 
@@ -58,7 +61,7 @@ def plain_steps(size, batch, iters=6, rounds=3):
     from mi_flexicubes import fit as F
 
     d = tempfile.mkdtemp()
-    rec = F.Reconstruction(os.path.join(BUNDLED, "spot.obj"), os.path.join(d, "run"),
+    rec = F.Reconstruction(resources.demo_mesh(), os.path.join(d, "run"),
                            F.FitConfig(res=64, iters=1000, views=8, image_size=size, batch=batch,
                                        depth_loss=QUALITY_DEPTH))
     per_round, every = [], []
@@ -78,67 +81,24 @@ def plain_steps(size, batch, iters=6, rounds=3):
 
 
 def timing(size, iters=6):
-    import drjit as dr
-
+    """Median seconds of each phase of ``Reconstruction.step`` (its
+    ``timer`` hook synchronises the device after every phase)."""
     from mi_flexicubes import fit as F
 
     d = tempfile.mkdtemp()
-    rec = F.Reconstruction(os.path.join(BUNDLED, "spot.obj"), os.path.join(d, "run"),
+    rec = F.Reconstruction(resources.demo_mesh(), os.path.join(d, "run"),
                            F.FitConfig(res=64, iters=1000, views=8, image_size=size, batch=8,
                                        depth_loss=QUALITY_DEPTH))
-    phases = {k: [] for k in ("extraction", "scene update", "render", "backward", "total")}
+    names = ("extraction", "render", "backward", "step")
+    phases = {k: [] for k in names + ("total",)}
     for it in range(2):  # warm-up
         rec.step(it)
-    # 2. the split, with the device synchronised between phases (slower)
-    # instrument one step by hand (the same operations as Reconstruction.step)
-    orig_render, orig_backward = F.R.render_mask, dr.backward
-    acc = {}
-
-    def timed(name, fn):
-        def wrap(*a, **kw):
-            t = time.perf_counter()
-            out = fn(*a, **kw)
-            dr.eval(out) if name == "render" else None
-            dr.sync_thread()
-            acc[name] = acc.get(name, 0.0) + time.perf_counter() - t
-            return out
-        return wrap
-
-    F.R.render_mask = timed("render", orig_render)
-    F.dr.backward = timed("backward", orig_backward)
-    shape = rec.shape
-    orig_extract = shape.extract
-
-    def extract(*a, **kw):
-        t = time.perf_counter()
-        res = shape.fc.extract(shape.sdf, alpha=shape.alpha, beta=shape.beta, gamma=shape.gamma,
-                               deform=shape.deform, training=shape.training)
-        dr.eval(res.vertices, res.faces, res.l_dev)
-        dr.sync_thread()
-        acc["extraction"] = acc.get("extraction", 0.0) + time.perf_counter() - t
-        t = time.perf_counter()
-        shape.result = res
-        shape.adapter.write(res.vertices, res.faces)
-        acc["scene update"] = acc.get("scene update", 0.0) + time.perf_counter() - t
-        return res
-
-    shape.extract = extract
-    try:
-        for it in range(iters + 2, 2 * iters + 4):
-            acc.clear()
-            t = time.perf_counter()
-            rec.step(it)
-            dr.sync_thread()
-            total = time.perf_counter() - t
-            if it >= iters + 4:
-                for k in ("extraction", "render", "backward"):
-                    phases[k].append(acc.get(k, 0.0))
-                phases["total"].append(total)
-                phases["scene update"].append(total - sum(acc.get(k, 0.0) for k in ("extraction", "render",
-                                                                                     "backward")))
-    finally:
-        F.R.render_mask, F.dr.backward = orig_render, orig_backward
-        shape.extract = orig_extract
+    for it in range(2, iters + 2):
+        marks = [time.perf_counter()]
+        rec.step(it, timer=lambda phase: marks.append(time.perf_counter()))
+        for k, a, b in zip(names, marks, marks[1:]):
+            phases[k].append(b - a)
+        phases["total"].append(marks[-1] - marks[0])
     return {k: statistics.median(v) for k, v in phases.items()}
 
 
@@ -628,7 +588,7 @@ def main():
             print(size, plain[size], ph, flush=True)
             rounds = ", ".join(f"{x:.3f}" for x in plain[size][1])
             rows.append(f"| {size}^2 | {plain[size][0]:.3f} ({rounds}) | " + " | ".join(
-                f"{ph[k]:.3f}" for k in ("extraction", "scene update", "render", "backward", "total")) + " |")
+                f"{ph[k]:.3f}" for k in ("extraction", "render", "backward", "step", "total")) + " |")
         batch4 = plain_steps(128, 4)
         met = plain[128][0] <= 0.5
         write_section("fit-timing", "\n".join([
@@ -641,12 +601,12 @@ def main():
             f"(depth term `{QUALITY_DEPTH}`). "
             "`step` is the plain time of one iteration: the median of 18 (3 rounds of 6 after 2 warm-up "
             "ones; the rounds' medians in brackets). The split is measured "
-            "separately with the device synchronised after every phase, which serialises work and inflates the "
-            "sum: `render` is the forward renders (mask and depth), `backward` the render adjoints and the "
-            "extraction's backward; `scene update + rest` is everything else (writing the mesh, the BVH, the "
-            "regularisers, the Adam step).",
+            "separately through the step's `timer` hook, which synchronises the device after every phase and so "
+            "serialises work and inflates the sum: `extraction` is `params.update()` (the extraction, writing "
+            "the mesh, the BVH), `render` the forward renders (mask and depth) and the regularisers' forward, "
+            "`backward` the one backward pass (render adjoints and the extraction's), `Adam` the optimiser step.",
             "",
-            "| image | step (s) | extraction (s) | scene update + rest (s) | render (s) | backward (s) | "
+            "| image | step (s) | extraction (s) | render (s) | backward (s) | Adam (s) | "
             "instrumented total (s) |",
             "|---|---|---|---|---|---|---|",
             *rows,

@@ -6,10 +6,11 @@ import os
 import numpy as np
 import pytest
 
+from mi_flexicubes import resources
 from mi_flexicubes.fit import FitConfig, Reconstruction, RunError, fit
 from mi_flexicubes.metrics import mesh_metrics
 
-SPOT = os.path.join(os.path.dirname(__file__), "data", "meshes", "spot.obj")
+SPOT = resources.demo_mesh()
 
 
 def small(**kw):
@@ -251,7 +252,7 @@ def test_grid_sdf_loss_fits_a_multiple_of_the_distance(tmp_path, scale):
     rec = Reconstruction(SPOT, str(tmp_path / "g"), small(w_sdf=2000.0, sdf_scale=scale, snapshot_every=0))
     rec.params.update(rec.opt)
     sdf = rec.opt["object.sdf"]
-    ls = rec._sdf_loss(np.random.default_rng(0), rec.shape.result, sdf, None, None)
+    ls = rec._sdf_loss(np.random.default_rng(0), sdf, None, None)
     pick = np.random.default_rng(0).choice(len(rec.sdf_pts), size=20000, replace=False)
     pred = _trilinear_numpy(rec.shape.fc.grid, np.asarray(sdf.numpy(), float), rec.sdf_pts[pick])
     want = np.mean((pred / scale - rec.sdf_vals[pick]) ** 2)
@@ -274,7 +275,7 @@ def test_mesh_sdf_loss_is_the_signed_distance_to_the_extracted_mesh(tmp_path):
     assert len(rec.sdf_pts) == 60000
     rec.params.update(rec.opt)
     V, F = rec.shape.result.numpy()
-    ls = rec._sdf_loss(np.random.default_rng(0), rec.shape.result, rec.opt["object.sdf"], None, None)
+    ls = rec._sdf_loss(np.random.default_rng(0), rec.opt["object.sdf"], None, None)
     # the same loss, computed by brute force over all triangles
     rng = np.random.default_rng(0)
     half = len(rec.sdf_pts) // 2
@@ -294,10 +295,11 @@ def test_cli_fit_reports_errors(tmp_path, capsys):
 
     assert main(["fit", str(tmp_path / "missing.obj"), "--out", str(tmp_path / "o")]) == 2
     assert "no such file" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        main(["fit", SPOT, "--res", "0", "--out", str(tmp_path / "o")])
-    with pytest.raises(SystemExit):
+    assert main(["fit", SPOT, "--res", "0", "--out", str(tmp_path / "o")]) == 2
+    assert "--res: expected an integer in [2," in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
         main(["fit", SPOT, "--sdf-loss", "points", "--out", str(tmp_path / "o")])
+    assert e.value.code == 2 and "--sdf-loss: invalid choice: 'points'" in capsys.readouterr().err
 
 
 def test_learning_rate_decay(tmp_path):
@@ -444,42 +446,34 @@ def test_refine_options_are_checked(tmp_path):
                                     dict(lr_sdf=0.0), dict(lr_weights=-0.01)])
 def test_negative_or_non_finite_weights_are_refused(tmp_path, option):
     (name, value), = option.items()
-    with pytest.raises(RunError, match=f"{name}: expected a (weight >= 0|learning rate > 0), got"):
+    with pytest.raises(RunError, match=f"{name}: expected a (finite number|number >= 0|number > 0), got"):
         Reconstruction(SPOT, str(tmp_path / "w"), small(**option))
     assert not (tmp_path / "w").exists()
 
 
-def test_split_backward_of_the_refinement_window_equals_one_backward():
-    """Before a refinement the step backpropagates the image surrogate first
-    (to read its SDF gradient) and the regularisers second; the sum must be
-    the gradient of one combined backward."""
+def test_split_backward_of_the_refinement_window_equals_one_backward(tmp_path):
+    """Before a refinement ``Reconstruction.step`` backpropagates the image
+    loss first (to read its SDF gradient) and the regularisers second; the
+    sum must be the gradient of the one combined backward of other steps."""
     import drjit as dr
-    import mitsuba as mi
 
-    import mi_flexicubes as mf
-
-    fc = mf.FlexiCubes(8)
-    s0 = (np.linalg.norm(fc.grid_vertices.numpy().T, axis=1) - 0.5).astype(np.float32)
-
-    def grads(split):
-        s = mi.Float(s0)
-        dr.enable_grad(s)
-        m = fc.extract(s, training=True)
-        surrogate = dr.sum(dr.dot(mi.Vector3f(m.vertices), mi.Vector3f(0.3, -0.2, 0.5)))
-        reg = 3.0 * dr.mean(m.l_dev)
-        if not split:
-            dr.backward(surrogate + reg)
-            return None, dr.grad(s).numpy()
-        dr.backward(surrogate, flags=dr.ADFlag.ClearInterior | dr.ADFlag.AllowNoGrad)
-        first = dr.grad(s).numpy().copy()
-        dr.backward(reg)
-        return first, dr.grad(s).numpy()
-
-    first, total = grads(True)
-    _, combined = grads(False)
-    assert np.abs(combined).max() > 0.1
-    assert np.allclose(total, combined, atol=1e-5)
-    assert not np.allclose(first, combined, atol=1e-3)  # the regulariser did contribute
+    cfg = small(iters=10, snapshot_every=0)
+    grads = {}
+    for tracking in (False, True):
+        rec = Reconstruction(SPOT, str(tmp_path / f"t{int(tracking)}"), cfg)
+        rec._tracking = lambda it, t=tracking: t
+        seen = {}
+        rec.opt.step = lambda rec=rec, seen=seen: seen.update(sdf=dr.grad(rec.opt["object.sdf"]).numpy().copy())
+        rec.step(0)
+        grads[tracking] = seen["sdf"]
+        if tracking:
+            image_only = rec.err_acc
+    scale = np.abs(grads[False]).max()
+    assert scale > 0
+    assert np.allclose(grads[True], grads[False], atol=1e-4 * scale)
+    # the image part alone was read, and the regularisers did contribute
+    assert image_only is not None and image_only.max() > 0
+    assert not np.allclose(image_only, np.abs(grads[False]), atol=1e-3 * scale)
 
 
 def test_refinement_with_the_sdf_loss_and_depth(tmp_path):

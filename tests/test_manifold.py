@@ -41,7 +41,7 @@ def test_closed_outward_manifold(res, seed, kind, training, weighted):
         rng = np.random.default_rng(seed + 1)
         kw = dict(alpha=rng.normal(size=(fc.n_cubes, 8)), beta=rng.normal(size=(fc.n_cubes, 12)),
                   gamma=rng.normal(size=fc.n_cubes), deform=rng.normal(size=(fc.n_vertices, 3)))
-    mesh = fc.extract(s, training=training, **kw)
+    mesh = fc.extract(s.ravel(), training=training, **kw)  # [z, y, x] C order: x fastest
     v, f = mesh.numpy()
     if (s < 0).sum() == 0:
         assert len(f) == 0 and len(v) == 0
@@ -110,7 +110,7 @@ def test_surface_ends_at_the_box(res, seed, kind):
     """A surface reaching the box is open exactly there, manifold elsewhere."""
     r, s = _field(res, seed, kind, boundary_positive=False)
     fc = mf.FlexiCubes(r, bbox=((0, 0, 0), r))
-    v, f = fc.extract(s).numpy()
+    v, f = fc.extract(s.ravel()).numpy()  # [z, y, x] C order: x fastest
     if len(f) == 0:
         return
     counts, dcounts = edge_face_counts(f)
