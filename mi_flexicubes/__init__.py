@@ -16,6 +16,7 @@ from .variant import _prepare_llvm_path
 
 _prepare_llvm_path()
 
+from . import render  # noqa: E402,F401  (mask_integrator, mask_scene_dict, render_mask, render_depth)
 from .flexicubes import FlexiCubes  # noqa: E402
 from .kaolin_layout import from_kaolin_layout, to_kaolin_layout  # noqa: E402
 from .mesh import FlexiCubesMesh  # noqa: E402

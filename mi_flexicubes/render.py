@@ -79,6 +79,41 @@ def mask_integrator(sppp: int = 1) -> dict:
     return {"type": "prb_projective", "max_depth": 1, "sppi": 0, "sppc": 0, "sppp": int(sppp), "guiding": "none"}
 
 
+def shaded_integrator() -> dict:
+    """``direct_projective`` settings for shaded losses (a diffuse object
+    under a directional light and a constant ambient term): direct
+    illumination only, the continuous derivative (``sppc``) and the primarily
+    visible silhouettes (``sppp``; both take ``mi.render``'s ``spp``), no
+    sampling of shadow and occlusion discontinuities (``sppi = 0``: exact
+    where the object shadows or occludes no part of itself, biased
+    elsewhere)."""
+    return {"type": "direct_projective", "sppc": 1, "sppp": 1, "sppi": 0, "guiding": "none"}
+
+
+def shaded_scene_dict(shape, views, size: int, fov: float, light_direction=(-0.3, -0.7, -0.6),
+                      irradiance: float = 2.5, ambient: float = 0.15, albedo: float = 0.6) -> dict:
+    """A scene rendering ``shape`` (a plugin dict or a loaded ``mi.Mesh``),
+    grey diffuse, lit by a directional light (``light_direction``, the
+    direction the light travels) and a constant ambient term, on a black
+    background: one sensor per camera-to-world matrix of ``views``;
+    :func:`shaded_integrator`'s settings."""
+    grey = {"type": "diffuse", "reflectance": {"type": "rgb", "value": float(albedo)}}
+    if isinstance(shape, dict):
+        obj = dict(shape, bsdf=grey)
+    else:
+        shape.set_bsdf(mi.load_dict(grey))
+        obj = shape
+    d = {"type": "scene", "integrator": shaded_integrator(),
+         "sun": {"type": "directional", "direction": [float(x) for x in light_direction],
+                 "irradiance": {"type": "rgb", "value": float(irradiance)}},
+         "object": obj}
+    if ambient > 0:
+        d["env"] = {"type": "constant", "radiance": {"type": "rgb", "value": float(ambient)}}
+    for i, T in enumerate(views):
+        d[f"view_{i:03d}"] = sensor_dict(T, size, fov)
+    return d
+
+
 def mask_scene_dict(shape, views, size: int, fov: float, sppp: int = 1) -> dict:
     """A scene rendering ``1 - mask`` of ``shape`` (a plugin dict or a loaded
     ``mi.Mesh``) from each view (one sensor each)."""

@@ -81,6 +81,7 @@ the mesh changed. docs/mitsuba.md shows the patterns.
 from __future__ import annotations
 
 import os
+import weakref
 
 import drjit as dr
 import mitsuba as mi
@@ -163,21 +164,27 @@ class _Link:
     (interior gradients are cleared after each pass, edges kept)."""
 
     def __init__(self, shape, params: dict, private: dict, flat: mi.Float, l_dev: mi.Float):
-        self.shape, self.params, self.private = shape, params, private
+        # weak: the outputs' AD nodes hold the operation, which holds this
+        # link; a strong reference back would keep every extraction alive
+        self.shape = weakref.ref(shape)
+        self.params, self.private = params, private
         self.flat, self.l_dev = flat, l_dev
         self.buffer = dr.detach(flat)  # the same memory as the mesh's buffer
         self.l_dev_value = dr.detach(l_dev)
-        self.armed = None  # (buffer, l_dev): the operation's current outputs
 
     def arm(self, write: bool = True) -> mi.Float:
-        """New outputs of :class:`_ExtractOp` for the current values, written
-        into the mesh (``write``) when this is still the shape's current
-        extraction. Returns the new buffer."""
+        """New outputs ``(buffer, l_dev)`` of :class:`_ExtractOp` for the
+        current values; when this is still the shape's current extraction,
+        they become the shape's (``shape.armed``) and, with ``write``, the
+        mesh's buffer. Returns the new buffer."""
         p = self.params
-        self.armed = dr.custom(_ExtractOp, self, p["sdf"], p["alpha"], p["beta"], p["gamma"], p["deform"])
-        if write and self.shape._link is self:
-            self.shape.adapter.arm(self.armed[0])
-        return self.armed[0]
+        armed = dr.custom(_ExtractOp, self, p["sdf"], p["alpha"], p["beta"], p["gamma"], p["deform"])
+        shape = self.shape()
+        if shape is not None and shape._link is self:
+            shape.armed = armed
+            if write:
+                shape.adapter.arm(armed[0])
+        return armed[0]
 
     def vjp(self, g_buffer, g_l_dev) -> dict:
         """The parameters' gradients for output gradients ``g_buffer``,
@@ -357,6 +364,8 @@ def shape_class():
                 #: the last extraction (detached: for inspection and outputs)
                 self.result = None
                 self._link = None
+                #: the current outputs (buffer, l_dev) of :class:`_ExtractOp`, or None
+                self.armed = None
                 #: the adaptive octree once refined (None: the uniform grid)
                 self.octree = None
                 self._uniform_tree = None  # cells() of the grid, built when asked
@@ -383,7 +392,7 @@ def shape_class():
                                         gamma=inputs["gamma"], deform=inputs["deform"], training=training)
                     flat = self.adapter.padded(res.vertices)
                 self.result = _detached_mesh(res)
-                self._link = None
+                self._link = self.armed = None
                 buffer = dr.detach(flat)
                 if attached:
                     self._link = _Link(self, params, private, flat, res.l_dev)
@@ -397,12 +406,12 @@ def shape_class():
             def l_dev(self) -> mi.Float:
                 """L_dev of each dual vertex of the last extraction,
                 differentiable in the parameters (see "Gradients")."""
-                return self.result.l_dev if self._link is None else self._link.armed[1]
+                return self.result.l_dev if self.armed is None else self.armed[1]
 
             def vertex_buffer(self) -> mi.Float:
                 """The mesh's flat, padded vertex buffer, differentiable in
                 the parameters (the one the renders use)."""
-                return self.adapter.padded(self.result.vertices) if self._link is None else self._link.armed[0]
+                return self.adapter.padded(self.result.vertices) if self.armed is None else self.armed[0]
 
             def differentiable_vertices(self) -> mi.Point3f:
                 """The last extraction's vertices, differentiable in the parameters."""

@@ -614,7 +614,7 @@ def main():
             f"Target: <= 0.5 s per iteration at 128^2 with 8 views: {'met' if met else 'not met'} "
             f"({plain[128][0]:.3f} s). The default `batch 4` (half the views per iteration) takes "
             f"{batch4[0]:.3f} s per step. Load average (1 min) when the run started: {load:.2f}; this "
-            "machine is shared, and the same code measured 0.69 s at 128^2 on a busier day.",
+            "machine is shared and its speed varies from run to run: compare only numbers of one run.",
         ]))
     if a.skip_quality:
         return 0

@@ -20,12 +20,13 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _bench_doc import write_section  # noqa: E402
 
 
-def _scene(res, size, views, integrator):
+def _scene(res, size, views, integrator, shaded=False):
     import mitsuba as mi
 
     from mi_flexicubes import render as R
 
-    d = R.mask_scene_dict({"type": "flexicubes", "resolution": res}, R.fibonacci_views(views, 3.2), size, 40.0)
+    make = R.shaded_scene_dict if shaded else R.mask_scene_dict
+    d = make({"type": "flexicubes", "resolution": res}, R.fibonacci_views(views, 3.2), size, 40.0)
     d["integrator"] = integrator
     scene = mi.load_dict(d)
     params = mi.traverse(scene)
@@ -36,17 +37,23 @@ def _scene(res, size, views, integrator):
     return scene, params, opt
 
 
-def loop_seconds(res, size, views, integrator, iters=4, warm=2):
+def loop_seconds(res, size, views, integrator, iters=4, warm=2, shaded=False, summed=False):
     import drjit as dr
     import mitsuba as mi
 
-    scene, params, opt = _scene(res, size, views, integrator)
+    scene, params, opt = _scene(res, size, views, integrator, shaded)
     ts = []
     for it in range(warm + iters):
         t = time.perf_counter()
+        total = mi.Float(0.0)
         for i in range(views):
             img = mi.render(scene, params, sensor=i, spp=4, seed=it * views + i)
-            dr.backward(dr.mean(dr.abs(img - 0.5)))
+            if summed:
+                total = total + dr.mean(dr.abs(img - 0.5)).array
+            else:
+                dr.backward(dr.mean(dr.abs(img - 0.5)))
+        if summed:
+            dr.backward(total)
         opt.step()
         params.update(opt)
         dr.sync_thread()
@@ -76,16 +83,25 @@ def main():
     import mitsuba as mi
 
     import mi_flexicubes as mf
-    from mi_flexicubes.render import mask_integrator
+    from mi_flexicubes.render import mask_integrator, shaded_integrator
 
     variant = mf.select_variant(os.environ.get("MI_FLEXICUBES_VARIANT", "llvm_ad_rgb"))
     load = os.getloadavg()[0]
     rows_loop = []
-    for res, size, views in ((16, 32, 4), (64, 128, 4)):
-        default = loop_seconds(res, size, views, {"type": "prb_projective"}, iters=2 if res > 16 else 3, warm=1)
-        fast = loop_seconds(res, size, views, mask_integrator())
-        rows_loop.append(f"| {res}^3 | {size}^2 | {views} | {default:.2f} | {fast:.3f} | {default / fast:.0f}x |")
-        print(rows_loop[-1], flush=True)
+    for kind, fast_integrator in (("mask", mask_integrator()), ("shaded", shaded_integrator())):
+        for res, size, views in ((16, 32, 4), (64, 128, 4)):
+            shaded = kind == "shaded"
+            default = loop_seconds(res, size, views, {"type": "prb_projective"}, iters=2 if res > 16 else 3,
+                                   warm=1, shaded=shaded)
+            fast = loop_seconds(res, size, views, fast_integrator, shaded=shaded)
+            rows_loop.append(f"| {kind} | {res}^3 | {size}^2 | {views} | {default:.2f} | {fast:.3f} | "
+                             f"{default / fast:.0f}x |")
+            print(rows_loop[-1], flush=True)
+    summed = loop_seconds(64, 128, 4, mask_integrator(), summed=True)
+    per_view = float(rows_loop[1].split("|")[6])
+    rows_pattern = [f"| one `dr.backward` per view | {per_view:.3f} |",
+                    f"| one `dr.backward` of the summed loss | {summed:.3f} |"]
+    print(rows_pattern, flush=True)
     rows_update = []
     for res in (32, 64, 128):
         sec, nv = update_seconds(res)
@@ -101,12 +117,21 @@ def main():
         "One iteration of the tutorial loop: `params.update(opt)`, then per view `mi.render(scene, params, "
         "sensor=i, spp=4)` and `dr.backward` of its mean absolute difference to a grey image, then "
         "`opt.step()` on all five parameters. Median seconds per iteration, `prb_projective` with its "
-        "defaults against `mi_flexicubes.render.mask_integrator()` (camera rays only, `sppi = sppc = 0`, "
-        "`sppp = 1`):",
+        "defaults against the settings for the loss: `mask` is `mask_scene_dict` (a black object on a "
+        "constant environment) with `mi_flexicubes.render.mask_integrator()` (camera rays only, "
+        "`sppi = sppc = 0`); `shaded` is `shaded_scene_dict` (grey diffuse, directional light, ambient term) "
+        "with `shaded_integrator()` (`direct_projective`, `sppi = 0`):",
         "",
-        "| grid | image | views | defaults (s) | mask settings (s) | ratio |",
-        "|---|---|---|---|---|---|",
+        "| scene | grid | image | views | defaults (s) | settings for the loss (s) | ratio |",
+        "|---|---|---|---|---|---|---|",
         *rows_loop,
+        "",
+        "The same mask loop at 64^3 and 128^2, 4 views, with one backward pass per view or one of the summed "
+        "loss (each backward pass runs the extraction's adjoint once):",
+        "",
+        "| pattern | seconds per iteration |",
+        "|---|---|",
+        *rows_pattern,
         "",
         "What `params.update()` costs after an Adam step (the extraction in training mode, writing the "
         "mesh, the scene's BVH rebuild), median of 5:",

@@ -73,9 +73,10 @@ def test_re_arming_is_what_makes_per_view_backward_correct(monkeypatch):
     arm = S._Link.arm
 
     def arm_once(self, write=True):
-        if self.armed is None:
+        if not getattr(self, "armed_once", False):
+            self.armed_once = True
             return arm(self, write)
-        return self.armed[0]
+        return None
 
     monkeypatch.setattr(S._Link, "arm", arm_once)
     broken = per_view_backward()
@@ -100,36 +101,53 @@ def _vertex_loss(v, l_dev):
     return dr.sum(dr.squared_norm(v) * (1 + 0.3 * v.x)) + 3 * dr.mean(l_dev)
 
 
-def test_mask_gradient_at_the_sdf_equals_central_differences():
-    """One view's mask loss: the SDF gradient equals central differences of
-    renders at a high sample count (a check of the whole chain: the render's
-    silhouette term, the re-armed buffer, the extraction)."""
-    size = 48
-    views = R.fibonacci_views(1, 3.2)
-    scene = mi.load_dict(R.mask_scene_dict({"type": "flexicubes", "resolution": 12}, views, size, 40.0, sppp=16))
+def _weighted_view_loss_differences(scene_dict, spp_fd, seed, count=3, eps=0.02):
+    """For one view of ``scene_dict``'s scene and the loss ``sum(w * image)``
+    (``w`` random per pixel): ``(index, gradient, central difference)`` at the
+    ``count`` largest SDF gradient entries (differences rendered at ``spp_fd``)."""
+    scene = mi.load_dict(scene_dict)
+    size = scene.sensors()[0].film().crop_size()[0]
     params = mi.traverse(scene)
     opt = mi.ad.Adam(lr=0.01)
     opt["object.sdf"] = params["object.sdf"]
     params.update(opt)
-    w = mi.Float(np.random.default_rng(0).uniform(0.5, 1.5, size * size).astype(np.float32))
+    w = mi.Float(np.random.default_rng(seed).uniform(0.5, 1.5, size * size).astype(np.float32))
 
     def loss(spp):
-        return dr.sum(R.render_mask(scene, 0, params, spp=spp, spp_grad=64, seed=3).array * w) / size ** 2
+        return dr.sum(mi.render(scene, params, sensor=0, spp=spp, spp_grad=64, seed=3).array * w) / size ** 2
 
     dr.backward(loss(16))
     g = dr.grad(opt["object.sdf"]).numpy()
     s0 = np.asarray(dr.detach(opt["object.sdf"]).numpy()).copy()
-    eps = 0.02
-    for i in np.argsort(-np.abs(g))[:3]:
+    out = []
+    for i in np.argsort(-np.abs(g))[:count]:
         vals = []
         for d in (eps, -eps):
             s = s0.copy()
             s[i] += d
             params["object.sdf"] = mi.Float(s)
             params.update()
-            vals.append(float(loss(512)[0]))
-        fd = (vals[0] - vals[1]) / (2 * eps)
-        assert abs(fd - g[i]) < 0.25 * abs(g[i]), (i, g[i], fd)
+            vals.append(float(loss(spp_fd)[0]))
+        out.append((i, g[i], (vals[0] - vals[1]) / (2 * eps)))
+    return out
+
+
+def test_mask_gradient_at_the_sdf_equals_central_differences():
+    """One view's mask loss (1 - the render): the SDF gradient equals central
+    differences of renders at a high sample count (the whole chain: the
+    render's silhouette term, the re-armed buffer, the extraction)."""
+    d = R.mask_scene_dict({"type": "flexicubes", "resolution": 12}, R.fibonacci_views(1, 3.2), 48, 40.0, sppp=16)
+    for i, g, fd in _weighted_view_loss_differences(d, spp_fd=512, seed=0):
+        assert abs(fd - g) < 0.25 * abs(g), (i, g, fd)
+
+
+def test_shaded_gradient_at_the_sdf_equals_central_differences():
+    """The shaded template (a grey diffuse object under a directional light
+    and an ambient term, ``shaded_integrator``): on a sphere, which shadows
+    no part of itself, the SDF gradient equals central differences."""
+    d = R.shaded_scene_dict({"type": "flexicubes", "resolution": 12}, R.fibonacci_views(1, 3.2), 40, 40.0)
+    for i, g, fd in _weighted_view_loss_differences(d, spp_fd=1024, seed=1):
+        assert np.sign(fd) == np.sign(g) and abs(fd - g) < 0.35 * abs(fd), (i, g, fd)
 
 
 def test_gradient_through_the_shape_equals_central_differences():
@@ -188,3 +206,48 @@ def test_registration_does_not_depend_on_import_order(order, tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.strip().endswith("OK 1")
+
+
+def test_the_mitsuba_page_runs(tmp_path, monkeypatch):
+    """docs/mitsuba.md's code: the loading example and the loop, as written
+    (two iterations, with references rendered from the scene itself)."""
+    import os
+    import re
+
+    page = open(os.path.join(os.path.dirname(os.path.dirname(__file__)), "docs", "mitsuba.md")).read()
+    blocks = re.findall(r"```python\n(.*?)```", page, re.S)
+    xml = re.findall(r"```xml\n(.*?)```", page, re.S)[0]
+    monkeypatch.chdir(tmp_path)
+    env = {}
+    exec(compile(blocks[0], "mitsuba.md", "exec"), env)
+    env["references"] = [mi.render(env["scene"], spp=4) * 0.0 + 0.5]
+    env["iterations"] = 2
+    exec(compile(blocks[1], "mitsuba.md", "exec"), env)
+    g = env["opt"]["object.sdf"]
+    assert dr.width(g) == 65 ** 3 and env["shape"].result.num_faces > 0
+    env.update(i=0, it=0)
+    exec(compile(blocks[2], "mitsuba.md", "exec"), env)
+    assert dr.width(env["depth"]) == 128 * 128
+    s = mi.load_string(f'<scene version="3.0.0">{xml}</scene>')
+    assert s.shapes()[0].fc.resolution == (64, 64, 64)
+
+
+def test_extractions_are_released():
+    """Each extraction's private graph is freed once a newer one replaces it
+    (and all of them with the scene): nothing holds them in a cycle."""
+    import gc
+
+    def live():
+        gc.collect()
+        return sum(isinstance(o, S._Link) for o in gc.get_objects())
+
+    before = live()
+    scene, params, opt = _scene()
+    for it in range(6):
+        for i in range(2):
+            dr.backward(_view_loss(scene, params, i, seed=it))
+        opt.step()
+        params.update(opt)
+    assert live() - before <= 2
+    del scene, params, opt
+    assert live() == before
