@@ -495,6 +495,7 @@ class Reconstruction:
         if resume and os.path.isfile(self._ckpt()):
             self._load_checkpoint()
         self._write_run_json()
+        self._write_views()
 
     def frame(self) -> dict:
         """How the fit's grid frame maps to the reference's coordinates:
@@ -812,9 +813,34 @@ class Reconstruction:
         self.sdf_vals = signed_distance(v, f, self.sdf_pts).astype(np.float32)
 
     def snapshot(self, it):
-        """A small mask render of view 0 (for the evolution image)."""
+        """A small mask render of view 0 (for the evolution image) and the
+        inference mesh of the current parameters, in the reference's
+        coordinates, as ``snapshots/mesh_NNNNN.ply`` (for viewers)."""
+        import trimesh
+
         m = R.render_mask(self.scene, 0, spp=4, seed=it).numpy()
         self.snapshots.append((it, m.astype(np.float32)))
+        sh = self.shape
+        cells = sh.fc if sh.octree is None else sh.octree
+        with dr.suspend_grad():
+            v, f = cells.extract(sh.sdf, alpha=sh.alpha, beta=sh.beta, gamma=sh.gamma, deform=sh.deform,
+                                 training=False).numpy()
+        d = os.path.join(self.out, "snapshots")
+        os.makedirs(d, exist_ok=True)
+        path = os.path.join(d, f"mesh_{it:05d}.ply")
+        trimesh.Trimesh(vertices=v / self.scale + self.center, faces=f, process=False).export(path + ".tmp.ply")
+        os.replace(path + ".tmp.ply", path)
+
+    def _write_views(self):
+        """``views.json``: the cameras of the run (field of view in degrees,
+        image size, camera-to-world matrices in Mitsuba's convention and in
+        the grid frame, see :meth:`frame`) and each view's reference image."""
+        images = (None if self.ref_mesh is None else
+                  [os.path.join("references", f"view_{i:03d}.exr") for i in range(len(self.poses))])
+        _atomic_json(os.path.join(self.out, "views.json"), {
+            "fov": float(self.fov), "size": int(self.size), "frame": self.frame(),
+            "views": [{"to_world": np.asarray(T, float).tolist(), **({"reference": images[i]} if images else {})}
+                      for i, T in enumerate(self.poses)]})
 
     def run(self, stop_after: int | None = None, progress: bool = True):
         cfg = self.cfg

@@ -88,6 +88,7 @@ import mitsuba as mi
 import numpy as np
 
 from .flexicubes import FlexiCubes
+from .grid import check_memory
 from .mesh import FlexiCubesMesh
 from .octree import Octree
 
@@ -351,6 +352,7 @@ def shape_class():
                 self.training = _boolean(props, "training", True)
                 capacity = _integer(props, "capacity", 0, 0)
                 self.fc = FlexiCubes(res, bbox=(lo, hi))
+                check_memory(self.fc, training=True, optimizer=False)  # before allocating anything
                 s0 = initial_sdf(self.fc, init)
                 _check_has_surface(s0, self.fc.resolution, init)
                 super().__init__(props.id() or "flexicubes", 3, 1, props, False, False)

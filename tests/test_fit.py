@@ -33,11 +33,15 @@ def test_short_reconstruction_improves(tmp_path):
     assert cd1 < 0.8 * cd0
     out = tmp_path / "run"
     for name in ("mesh.ply", "mesh.obj", "metrics.json", "checkpoint.npz", "run.json", "evolution.png",
-                 "renders/view_000.png", "references/view_000.exr", "losses.csv"):
+                 "renders/view_000.png", "references/view_000.exr", "losses.csv", "views.json",
+                 "snapshots/mesh_00000.ply", "snapshots/mesh_00020.ply"):
         assert (out / name).exists(), name
     m = json.loads((out / "metrics.json").read_text())
     assert m["metrics"]["non_manifold_edges"] == 0 and m["mask_iou"] > 0.5
     assert report["faces"] > 0
+    views = json.loads((out / "views.json").read_text())
+    assert len(views["views"]) == 4 and views["fov"] == rec.fov and views["views"][0]["reference"].endswith(".exr")
+    assert np.allclose(views["views"][1]["to_world"], rec.poses[1])
     # the mesh is written in the reference's own coordinates
     import trimesh
 

@@ -251,3 +251,10 @@ def test_extractions_are_released():
     assert live() - before <= 2
     del scene, params, opt
     assert live() == before
+
+
+def test_a_grid_too_large_for_the_machine_is_refused_before_allocating():
+    with pytest.raises(Exception, match=r"resolution: .* needs about [0-9.]+ GiB, more than"):
+        mi.load_dict({"type": "scene", "o": {"type": "flexicubes", "resolution": 700}})
+    with pytest.raises(Exception, match="resolution: a 800x800x800 grid needs"):
+        mi.load_dict({"type": "scene", "o": {"type": "flexicubes", "resolution": 800}})
