@@ -12,9 +12,9 @@ Importing the package prepares Dr.Jit to load a libLLVM >= 17 (see
 is set.
 """
 
-from .variant import _prepare_llvm_path
+from .variant import prepare_llvm_path
 
-_prepare_llvm_path()
+prepare_llvm_path()
 
 from . import render  # noqa: E402,F401  (mask_integrator, mask_scene_dict, render_mask, render_depth)
 from .flexicubes import FlexiCubes  # noqa: E402

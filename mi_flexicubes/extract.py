@@ -44,42 +44,21 @@ import mitsuba as mi
 import numpy as np
 
 from . import tables
+from .kernels import compact, gather_var, per_variant, sel3
 
-_TABLE_CACHE: dict = {}
-
-
-def _tables():
-    """The derived tables as Dr.Jit arrays of the current variant."""
-    key = mi.variant()
-    if key not in _TABLE_CACHE:
-        amb = np.zeros(256, np.uint32)
-        for c in np.nonzero(tables.AMBIGUOUS_FLAG)[0]:
-            axis = int(np.nonzero(tables.AMBIGUOUS_DIRECTION[c])[0][0])
-            side = int(tables.AMBIGUOUS_DIRECTION[c, axis] > 0)
-            amb[c] = 1 + 2 * axis + side
-        _TABLE_CACHE[key] = dict(
-            vert=mi.UInt32(tables.packed_edge_vertex()),
-            sc=mi.UInt32(tables.sign_change_mask()),
-            nv=mi.UInt32(tables.NUM_VERTICES.astype(np.uint32)),
-            amb=mi.UInt32(amb),
-        )
-    return _TABLE_CACHE[key]
-
-
-def _gather_var(dtype, source, index, active=True):
-    """``dr.gather`` from an array whose width changes between extractions.
-
-    The adjoint of a gather is a scatter-add; with Dr.Jit's default mode on
-    the LLVM backend (``Expand``) the source's width becomes a literal of the
-    compiled kernel, so an optimisation whose surface changes size would
-    compile new kernels every step. ``Local`` (pre-reduced atomics) does not.
-    """
-    return dr.gather(dtype, source, index, active, mode=dr.ReduceMode.Local)
-
-
-def _sel3(a, x, y, z):
-    """``(x, y, z)[a]`` for a per-lane axis index ``a``."""
-    return dr.select(a == 0, x, dr.select(a == 1, y, z))
+@per_variant
+def device_tables():
+    """The derived tables (:mod:`.tables`) as Dr.Jit arrays of the current
+    variant: ``vert`` (packed dual vertex per edge and case), ``sc``
+    (sign-change edge masks), ``nv`` (dual vertices per case) and ``amb``
+    (the C16/C19 ambiguity code: 0, or 1 + 2 axis + side)."""
+    amb = np.zeros(256, np.uint32)
+    for c in np.nonzero(tables.AMBIGUOUS_FLAG)[0]:
+        axis = int(np.nonzero(tables.AMBIGUOUS_DIRECTION[c])[0][0])
+        side = int(tables.AMBIGUOUS_DIRECTION[c, axis] > 0)
+        amb[c] = 1 + 2 * axis + side
+    return dict(vert=mi.UInt32(tables.packed_edge_vertex()), sc=mi.UInt32(tables.sign_change_mask()),
+                nv=mi.UInt32(tables.NUM_VERTICES.astype(np.uint32)), amb=mi.UInt32(amb))
 
 
 def _cube_coords(grid, cube):
@@ -117,59 +96,6 @@ def _safe_norm(v):
     return dr.sqrt(dr.squared_norm(v) + 1e-30)
 
 
-def _surface_index(surf, k):
-    """Dense index ``surf[s] k + j`` of entry j of surface cube s (width S k)."""
-    idx = dr.arange(mi.UInt32, dr.width(surf) * k)
-    s = idx // k
-    return dr.gather(mi.UInt32, surf, s) * k + (idx - s * k)
-
-
-def _parallel_zeros(n):
-    """A materialised zero array of width n, written by a parallel kernel
-    (Dr.Jit's host memset is single-threaded: about 4x slower here)."""
-    zero = dr.opaque(mi.Float, 0.0, 1)
-    out = dr.gather(mi.Float, zero, dr.zeros(mi.UInt32, n))
-    dr.eval(out)
-    return out
-
-
-class _SurfaceCompact(dr.CustomOp):
-    r"""Gather ``k`` values per surface cube from a dense per-cube array.
-
-    ``out[s k + j] = src[surf[s] k + j]``. Surface cubes are distinct, so the
-    adjoint is a plain scatter of ``grad_out`` into a zero array, which is
-    written here by a parallel kernel instead of Dr.Jit's single-threaded
-    memset: for alpha and beta at 256^3 that is 1.3 GB of gradient per step.
-    """
-
-    def eval(self, src, surf, k):
-        self.k, self.n, self.surf = k, dr.width(src), surf
-        return dr.gather(mi.Float, src, self._index())
-
-    def _index(self):
-        return _surface_index(self.surf, self.k)
-
-    def forward(self):
-        self.set_grad_out(dr.gather(mi.Float, self.grad_in("src"), self._index()))
-
-    def backward(self):
-        g = _parallel_zeros(self.n)
-        dr.scatter(g, self.grad_out(), self._index())
-        self.set_grad_in("src", g)
-
-    def name(self):
-        return "SurfaceCompact"
-
-
-def _compact(src, k, surf):
-    """Per-surface-cube copy of a dense per-cube array (None stays None)."""
-    if src is None:
-        return None
-    if not dr.grad_enabled(src):
-        return dr.gather(mi.Float, src, _surface_index(surf, k))
-    return dr.custom(_SurfaceCompact, src, surf, k)
-
-
 def grid_position(grid, deform, ix, iy, iz, vid):
     """Deformed position of grid vertex ``vid`` = (ix, iy, iz) (UInt32 or Float
     coordinates): ``bbox_min + (i, j, k) cell + tanh(deform) cell / 2``."""
@@ -184,7 +110,7 @@ def grid_position(grid, deform, ix, iy, iz, vid):
     return mi.Point3f(*coords)
 
 
-class _Corners:
+class Corners:
     """SDF, position, weight and features at the 8 corners of one cube per lane.
 
     ``vids``: the 8 corner vertex ids (UInt32 per lane); ``pos``: their 8
@@ -200,7 +126,7 @@ class _Corners:
             self.p.append(pos[c])
             if alpha_s is not None:
                 self.alpha.append(_activate_weight(
-                    _gather_var(mi.Float, alpha_s, surf_index * 8 + c), inp["weight_scale"]))
+                    gather_var(mi.Float, alpha_s, surf_index * 8 + c), inp["weight_scale"]))
             else:
                 self.alpha.append(None)
             self.f.append([dr.gather(mi.Float, inp["features"], vid * nf + ch) for ch in range(nf)])
@@ -223,7 +149,7 @@ def dual_vertices(cor, dcase, k_of, s_of, beta_s, inp, grad_func=None, qef_reg_s
     r"""Positions, features and L_dev of dual vertices (one per lane).
 
     Args:
-        cor: :class:`_Corners` of each lane's cube.
+        cor: :class:`Corners` of each lane's cube.
         dcase: the configuration whose table the cube uses; ``k_of``: which of
             its dual vertices the lane is; ``s_of``: its surface-cube index
             (for ``beta_s``, the per-surface-cube raw edge weights, or None).
@@ -232,7 +158,7 @@ def dual_vertices(cor, dcase, k_of, s_of, beta_s, inp, grad_func=None, qef_reg_s
         ``(verts, feats, l_dev, owned, zcross)``: Point3f, list of C Floats,
         Float, and per edge the ownership mask and unweighted crossing.
     """
-    T = _tables()
+    T = device_tables()
     Float = mi.Float
     nf, ws = inp["n_features"], inp["weight_scale"]
     vt = dr.gather(mi.UInt32, T["vert"], dcase)
@@ -251,7 +177,7 @@ def dual_vertices(cor, dcase, k_of, s_of, beta_s, inp, grad_func=None, qef_reg_s
         den = dr.select(act, w1 - w0, 1.0)
         u = (cor.p[c0] * w1 - cor.p[c1] * w0) / den
         if beta_s is not None:
-            b = _activate_weight(_gather_var(Float, beta_s, s_of * 12 + e, act), ws)
+            b = _activate_weight(gather_var(Float, beta_s, s_of * 12 + e, act), ws)
         else:
             b = Float(1)
         b = dr.select(act, b, 0.0)
@@ -332,7 +258,7 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
         (Float, one per dual vertex), ``features`` (list of C Floats, one
         per output vertex) and ``n_dual`` (V).
     """
-    T = _tables()
+    T = device_tables()
     UInt32, Float = mi.UInt32, mi.Float
     nf = inp["n_features"]
     ws = inp["weight_scale"]
@@ -364,9 +290,9 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
     flag = amb != 0
     face = amb - 1
     axis, side = face >> 1, face & 1
-    coord = _sel3(axis, sx_, sy_, sz_)
-    extent = _sel3(axis, UInt32(rx), UInt32(ry), UInt32(rz))
-    cstride = _sel3(axis, UInt32(1), UInt32(rx), UInt32(rx * ry))
+    coord = sel3(axis, sx_, sy_, sz_)
+    extent = sel3(axis, UInt32(rx), UInt32(ry), UInt32(rz))
+    cstride = sel3(axis, UInt32(1), UInt32(rx), UInt32(rx * ry))
     in_range = dr.select(side == 1, coord + 1 < extent, coord >= 1)
     active = flag & in_range
     neighbour = dr.select(side == 1, surf + cstride, surf - cstride)
@@ -384,7 +310,7 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
     if keep is not None:
         keep.update(cube_to_surf=cube_to_surf)
     # per-surface-cube copies of the weights (gradients written densely in one pass)
-    alpha_s, beta_s, gamma_s = (_compact(inp[name], k, surf)
+    alpha_s, beta_s, gamma_s = (compact(inp[name], k, surf)
                                 for name, k in (("alpha", 8), ("beta", 12), ("gamma", 1)))
     timer.mark("surface", cube_to_surf)
 
@@ -396,7 +322,7 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
     k_of = dv & 3
     dcube = dr.gather(UInt32, surf, s_of)
     dcase = dr.gather(UInt32, case_r, s_of)
-    cor = _Corners.of_grid(grid, inp, dcube, s_of, alpha_s)
+    cor = Corners.of_grid(grid, inp, dcube, s_of, alpha_s)
     verts, feats, l_dev, _, _ = dual_vertices(cor, dcase, k_of, s_of, beta_s, inp, grad_func, qef_reg_scale)
     dr.eval(verts, l_dev, *feats)
     timer.mark("vertices")
@@ -410,8 +336,8 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
     qcase = dr.gather(UInt32, case_s, qs)
     qscm = dr.gather(UInt32, T["sc"], qcase)
     qx, qy, qz = (dr.gather(UInt32, c, qs) for c in (sx_, sy_, sz_))
-    cu = _sel3(qa, qy, qz, qx)
-    cv = _sel3(qa, qz, qx, qy)
+    cu = sel3(qa, qy, qz, qx)
+    cv = sel3(qa, qz, qx, qy)
     has_quad = (((qscm >> (4 * qa)) & 1) == 1) & (cu >= 1) & (cv >= 1)
     quad = dr.compress(has_quad)
     n_quads = dr.width(quad)
@@ -426,8 +352,8 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
     cube2 = dr.gather(UInt32, surf, s2)
     lower_inside = (dr.gather(UInt32, case_s, s2) & 1) == 1
     flip = ~lower_inside
-    su = _sel3(a2, UInt32(rx), UInt32(rx * ry), UInt32(1))
-    sv = _sel3(a2, UInt32(rx * ry), UInt32(1), UInt32(rx))
+    su = sel3(a2, UInt32(rx), UInt32(rx * ry), UInt32(1))
+    sv = sel3(a2, UInt32(rx * ry), UInt32(1), UInt32(rx))
     # Counter-clockwise about +a: cubes at (du, dv) = (-1,-1), (0,-1), (0,0), (-1,0).
     qcubes = [cube2 - su - sv, cube2 - sv, cube2, cube2 - su]
     local = [3, 2, 0, 1]
@@ -448,7 +374,7 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
         # in training the midpoint then sits on that diagonal, so the 4
         # triangles around it subdivide the 2 and their tets stay positive).
         v0 = cube_corner0(grid, cube2)[3]
-        step = _sel3(a2, UInt32(sx), UInt32(sy), UInt32(sz))
+        step = sel3(a2, UInt32(sx), UInt32(sy), UInt32(sz))
         apex_v = dr.select(lower_inside, v0, v0 + step)
         apex = grid_position(grid, inp["deform"], *vertex_coords(grid, apex_v), apex_v)
         P = [dr.gather(mi.Point3f, dr.detach(verts), r) for r in (r0, r1, r2, r3)]
@@ -485,7 +411,7 @@ def orient_quads(qv, qs, flip, verts, gamma_s, weight_scale, grad_func):
         return (R4, *qef_split_scores(verts, R4, grad_func))
     if gamma_s is None:
         return R4, mi.Float(1), mi.Float(1)
-    g = [_activate_gamma(_gather_var(mi.Float, gamma_s, sq), weight_scale) for sq in qs]
+    g = [_activate_gamma(gather_var(mi.Float, gamma_s, sq), weight_scale) for sq in qs]
     return R4, g[0] * g[2], g[1] * g[3]
 
 
@@ -548,11 +474,11 @@ def triangulate(verts, feats, l_dev, R4, g_main, g_anti, tie_anti, training, n_d
 
     # Training: a gamma-weighted midpoint per quad and 4 triangles around it.
     wsum_q = g_main + g_anti + 1e-8
-    p = [_gather_var(mi.Point3f, verts, r) for r in (r0, r1, r2, r3)]
+    p = [gather_var(mi.Point3f, verts, r) for r in (r0, r1, r2, r3)]
     center = ((p[0] + p[2]) * (0.5 * g_main) + (p[1] + p[3]) * (0.5 * g_anti)) / wsum_q
     fc = []
     for ch in range(nf):
-        fq = [_gather_var(Float, feats[ch], r) for r in (r0, r1, r2, r3)]
+        fq = [gather_var(Float, feats[ch], r) for r in (r0, r1, r2, r3)]
         fc.append(((fq[0] + fq[2]) * (0.5 * g_main) + (fq[1] + fq[3]) * (0.5 * g_anti)) / wsum_q)
     dr.eval(r0, r1, r2, r3, center, *fc)
     n_out = n_dual + n_quads
@@ -562,8 +488,8 @@ def triangulate(verts, feats, l_dev, R4, g_main, g_anti, tie_anti, training, n_d
     idx = dr.arange(UInt32, n_out)
     is_dual = idx < nd
     qi = idx - nd
-    vertices = _gather_var(mi.Point3f, verts, idx, is_dual) + _gather_var(mi.Point3f, center, qi, ~is_dual)
-    features = [_gather_var(Float, feats[ch], idx, is_dual) + _gather_var(Float, fc[ch], qi, ~is_dual)
+    vertices = gather_var(mi.Point3f, verts, idx, is_dual) + gather_var(mi.Point3f, center, qi, ~is_dual)
+    features = [gather_var(Float, feats[ch], idx, is_dual) + gather_var(Float, fc[ch], qi, ~is_dual)
                 for ch in range(nf)]
     fid = dr.arange(UInt32, 4 * n_quads)
     q = fid >> 2

@@ -64,7 +64,6 @@ reference's coordinates), ``metrics.json``, ``references/`` (EXR),
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
 import signal
@@ -81,8 +80,10 @@ from .closest_point import point_mesh_distance
 from .extract import vertex_coords
 from .grid import Grid, check_memory
 from .mesh_sdf import inside_scene, is_closed, signed_distance
+from .recon.rundir import (adam_moments, atomic_json, atomic_savez, checkpoint_iterations, file_digest,
+                           set_adam_moments)
 from .recon.config import (DEPTH_LOSSES, OUTPUT_OPTIONS, SDF_LOSSES, ConfigError, FitConfig,  # noqa: F401
-                            as_dict, validate)
+                            as_dict, validate)  # DEPTH_LOSSES, SDF_LOSSES: also reachable as fit.*
 from .shape import PARAMS, EmptySurfaceError
 
 
@@ -108,12 +109,6 @@ def _run_difference(old, new) -> str:
 
 # -- references ---------------------------------------------------------------
 
-def _sha(path):
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()[:16]
 
 
 def load_reference_mesh(path: str):
@@ -389,15 +384,6 @@ def deferred_interrupts():
         _SIGINT["pending"] = False
 
 
-def _checkpoint_iterations(path):
-    """Iterations done by the run whose checkpoint is ``path`` (None if unreadable)."""
-    try:
-        with np.load(path) as ck:
-            return int(ck["iteration"]) + 1
-    except Exception:  # a truncated or foreign file: reported when it is loaded
-        return None
-
-
 def _plugin_message(e: Exception) -> str:
     """The one line of an error raised inside the shape plugin's constructor
     (Mitsuba passes it on inside a longer message)."""
@@ -407,19 +393,6 @@ def _plugin_message(e: Exception) -> str:
             if kind in ln:
                 return ln.split(kind, 1)[1]
     return lines[-1] if lines else type(e).__name__
-
-
-def _atomic_savez(path, **arrays):
-    tmp = path + ".tmp.npz"
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
-
-
-def _atomic_json(path, obj):
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump(obj, fh, indent=2)
-    os.replace(tmp, path)
 
 
 class Reconstruction:
@@ -511,7 +484,7 @@ class Reconstruction:
         for k in OUTPUT_OPTIONS:
             cfg.pop(k)
         ref = os.path.abspath(self.reference)
-        ident = _sha(ref) if os.path.isfile(ref) else ref
+        ident = file_digest(ref) if os.path.isfile(ref) else ref
         # through JSON, as run.json stores it (tuples become lists)
         return json.loads(json.dumps({"reference": ref, "reference_id": ident, "config": cfg}))
 
@@ -540,7 +513,7 @@ class Reconstruction:
                 raise RunError(f"out: {self.out} already holds this run; pass --resume to continue it "
                                "or choose another folder (nothing was changed)")
             else:
-                done = _checkpoint_iterations(self._ckpt())
+                done = checkpoint_iterations(self._ckpt())
                 if done is not None and done > self.cfg.iters:
                     raise RunError(f"iters: the run in {self.out} has done {done} iterations; set it to "
                                    f"{done} or more to continue or rewrite it, or choose another folder "
@@ -566,7 +539,7 @@ class Reconstruction:
         data = {"run": self._run_id()}
         if hasattr(self, "scale"):
             data["frame"] = self.frame()
-        _atomic_json(os.path.join(self.out, "run.json"), data)
+        atomic_json(os.path.join(self.out, "run.json"), data)
 
     # ---- checkpoints
     def _ckpt(self):
@@ -577,12 +550,10 @@ class Reconstruction:
                   # x_reference = x_grid / frame_scale + frame_center
                   "frame_scale": np.float64(self.scale), "frame_center": np.asarray(self.center, np.float64)}
         for k in self.keys:
-            value, promoted, lr, (t, m, v, vmax) = self.opt.state[k]
             name = k.split(".", 1)[1]
             arrays[f"p_{name}"] = np.asarray(self.opt[k].numpy())
-            arrays[f"t_{name}"] = np.asarray(t.numpy())
-            arrays[f"m_{name}"] = np.asarray(m.numpy())
-            arrays[f"v_{name}"] = np.asarray(v.numpy())
+            for part, a in adam_moments(self.opt, k).items():
+                arrays[f"{part}_{name}"] = a
         tree = self.shape.octree
         if tree is not None:
             arrays.update(octree_levels=tree.levels, octree_coords=tree.coords)
@@ -591,7 +562,7 @@ class Reconstruction:
         if self.snapshots:
             arrays["snapshots"] = np.stack([s for _, s in self.snapshots])
             arrays["snapshot_iters"] = np.asarray([i for i, _ in self.snapshots])
-        _atomic_savez(self._ckpt(), **arrays)
+        atomic_savez(self._ckpt(), **arrays)
 
     def _load_checkpoint(self):
         try:
@@ -620,9 +591,7 @@ class Reconstruction:
                 raise RunError(f"resume: checkpoint {name} has {dr.width(p)} values, this run needs "
                                f"{dr.width(self.params[k])}")
             self.opt[k] = p
-            value, promoted, lr, (t, m, v, vmax) = self.opt.state[k]
-            self.opt.state[k] = (value, promoted, lr, (type(t)(ck[f"t_{name}"]), mi.Float(ck[f"m_{name}"]),
-                                                       mi.Float(ck[f"v_{name}"]), vmax))
+            set_adam_moments(self.opt, k, ck[f"t_{name}"], ck[f"m_{name}"], ck[f"v_{name}"])
         self.start = int(ck["iteration"]) + 1
         if self.start > self.cfg.iters:
             raise RunError(f"iters: the run in {self.out} has done {self.start} iterations; set it to "
@@ -837,7 +806,7 @@ class Reconstruction:
         the grid frame, see :meth:`frame`) and each view's reference image."""
         images = (None if self.ref_mesh is None else
                   [os.path.join("references", f"view_{i:03d}.exr") for i in range(len(self.poses))])
-        _atomic_json(os.path.join(self.out, "views.json"), {
+        atomic_json(os.path.join(self.out, "views.json"), {
             "fov": float(self.fov), "size": int(self.size), "frame": self.frame(),
             "views": [{"to_world": np.asarray(T, float).tolist(), **({"reference": images[i]} if images else {})}
                       for i, T in enumerate(self.poses)]})
@@ -937,7 +906,7 @@ class Reconstruction:
             report["bubbles_removed"] = count_bubbles(self.shape.fc.grid, self.shape.sdf)
         if self.cfg.tets:
             report["tets"] = self._write_tets(final_sdf)
-        _atomic_json(os.path.join(self.out, "metrics.json"), report)
+        atomic_json(os.path.join(self.out, "metrics.json"), report)
         hist = np.asarray(self.history)
         np.savetxt(os.path.join(self.out, "losses.csv"), hist, delimiter=",",
                    header=",".join(report["history_columns"]), comments="")

@@ -65,7 +65,7 @@ _BASE_BYTES = 64 * 2**20
 _MARGIN = 1.2
 
 
-def _parse_resolution(resolution) -> tuple[int, int, int]:
+def parse_resolution(resolution) -> tuple[int, int, int]:
     if isinstance(resolution, (int, np.integer)) and not isinstance(resolution, bool):
         res = (int(resolution),) * 3
     else:
@@ -85,7 +85,7 @@ def _parse_resolution(resolution) -> tuple[int, int, int]:
     return res
 
 
-def _parse_bbox(bbox) -> tuple[np.ndarray, np.ndarray]:
+def parse_bbox(bbox) -> tuple[np.ndarray, np.ndarray]:
     try:
         lo, hi = (np.asarray(b, dtype=np.float64) for b in bbox)
     except (TypeError, ValueError):
@@ -143,8 +143,8 @@ class Grid:
 
     @staticmethod
     def create(resolution, bbox=((-1, -1, -1), (1, 1, 1))) -> "Grid":
-        lo, hi = _parse_bbox(bbox)
-        return Grid(_parse_resolution(resolution), lo, hi)
+        lo, hi = parse_bbox(bbox)
+        return Grid(parse_resolution(resolution), lo, hi)
 
     @property
     def cell(self) -> np.ndarray:

@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import tables
-from .grid import _parse_resolution
+from .grid import parse_resolution
 
 #: kaolin's cube edges as corner pairs, in its edge order.
 KAOLIN_EDGES = np.array([(0, 1), (1, 5), (4, 5), (0, 4), (2, 3), (3, 7), (6, 7), (2, 6),
@@ -93,7 +93,7 @@ def to_kaolin_layout(resolution, **arrays) -> dict:
 
 
 def _convert_all(resolution, arrays, to_ours):
-    res = _parse_resolution(resolution)
+    res = parse_resolution(resolution)
     out = {}
     for name, value in arrays.items():
         if name not in _PER_VERTEX and name not in _PER_CUBE:

@@ -197,10 +197,10 @@ def self_intersections(v, f):
     the triangle it pierces (a lower bound: one hit per edge)."""
     import mitsuba as mi
 
+    from .flexicubes import require_ad_variant
     from .render import mesh_shape
-    from .variant import select_variant
 
-    select_variant()  # keeps a variant already set; picks one otherwise
+    require_ad_variant("self_intersections")  # ray casting needs a JIT variant: the caller's choice
     v, f = _merge_by_position(v, f)
     if len(f) == 0:
         return np.zeros((0, 2, 3)), np.zeros((0, 3, 3))

@@ -74,7 +74,8 @@ import mitsuba as mi
 import numpy as np
 
 from . import tables
-from .extract import _compact, _Corners, _tables, dual_vertices, orient_quads, triangulate
+from .extract import Corners, device_tables, dual_vertices, orient_quads, triangulate
+from .kernels import compact, per_variant
 from .flexicubes import require_ad_variant
 from .inputs import extraction_inputs
 from .mesh import FlexiCubesMesh
@@ -125,15 +126,9 @@ def _paired_vertex_table() -> np.ndarray:
     return out
 
 
-_OCT_TABLE: dict = {}
-
-
+@per_variant
 def _oct_table():
-    key = mi.variant()
-    if key not in _OCT_TABLE:
-        _OCT_TABLE[key] = (mi.UInt32(_octree_vertex_table().ravel()),
-                           mi.UInt32(_paired_vertex_table().ravel()))
-    return _OCT_TABLE[key]
+    return (mi.UInt32(_octree_vertex_table().ravel()), mi.UInt32(_paired_vertex_table().ravel()))
 
 
 def _corner_weights(u) -> np.ndarray:
@@ -173,12 +168,12 @@ class Octree:
     """
 
     def __init__(self, root_res, bbox=((-1, -1, -1), (1, 1, 1)), levels=None, coords=None):
-        from .grid import MAX_ARRAY_SIZE, _parse_bbox, _parse_resolution, check_size
+        from .grid import MAX_ARRAY_SIZE, check_size, parse_bbox, parse_resolution
 
         require_ad_variant("Octree")
-        self.root_res = np.array(_parse_resolution(root_res), np.int64)
+        self.root_res = np.array(parse_resolution(root_res), np.int64)
         check_size(tuple(self.root_res))  # before the root grid's leaves are built
-        lo, hi = _parse_bbox(bbox)
+        lo, hi = parse_bbox(bbox)
         self.bbox_min, self.bbox_max = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
         if levels is None:
             rx, ry, rz = self.root_res
@@ -445,7 +440,7 @@ class Octree:
             d = mi.Vector3f(*[dr.gather(mi.Float, deform, dr.arange(mi.UInt32, self.n_vertices) * 3 + a)
                               for a in range(3)])
             p = mi.Point3f(p + dr.tanh(d) * (0.5 * D["vcell"]))
-        T = _tables()
+        T = device_tables()
         for slot, src, is_face, corners, face in D["passes"]:
             hang = slot != _NONE
             vals = [dr.gather(mi.Float, s, j) for j in src]
@@ -772,7 +767,7 @@ def _empty(n_features=0):
 
 
 def _extract(tree: Octree, inp: dict, training: bool, stats, grad_func=None, qef_reg_scale=1e-3) -> dict:
-    T = _tables()
+    T = device_tables()
     U, Float = mi.UInt32, mi.Float
     D = tree._dr
     ws = inp["weight_scale"]
@@ -837,7 +832,7 @@ def _extract(tree: Octree, inp: dict, training: bool, stats, grad_func=None, qef
     vbase = dr.prefix_sum(nvc)
     leaf_to_surf = dr.full(U, _NONE, tree.n_leaves)
     dr.scatter(leaf_to_surf, dr.arange(U, n_surf), surf)
-    alpha_s, beta_s, gamma_s = (_compact(inp[name], k, surf)
+    alpha_s, beta_s, gamma_s = (compact(inp[name], k, surf)
                                 for name, k in (("alpha", 8), ("beta", 12), ("gamma", 1)))
 
     # dual vertices
@@ -851,7 +846,7 @@ def _extract(tree: Octree, inp: dict, training: bool, stats, grad_func=None, qef
     inp_c = dict(inp, sdf=s_eff)
     if inp["n_features"]:
         inp_c["features"] = tree.constrained_features(inp["features"], inp["n_features"])
-    cor = _Corners(inp_c, vids, pos, s_of, alpha_s)
+    cor = Corners(inp_c, vids, pos, s_of, alpha_s)
     verts, feats, l_dev, _, _ = dual_vertices(cor, dr.gather(U, case_r, s_of), k_of, s_of, beta_s, inp,
                                               grad_func, qef_reg_scale)
     dr.eval(verts, l_dev)

@@ -122,7 +122,7 @@ class MeshAdapter:
         if n > self.capacity:
             self.capacity = max(int(n * self.GROWTH), 64)
         i = dr.arange(mi.UInt32, self.capacity)
-        # Local mode: the default adjoint would make n a kernel literal (see extract._gather_var)
+        # Local mode: the default adjoint would make n a kernel literal (see kernels.gather_var)
         padded = dr.gather(mi.Point3f, vertices, dr.select(i < dr.opaque(mi.UInt32, n), i, 0),
                            mode=dr.ReduceMode.Local)
         return dr.ravel(padded)

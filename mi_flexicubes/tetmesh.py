@@ -50,23 +50,19 @@ import numpy as np
 
 from . import tables
 from . import untangle as _untangle
-from .extract import _gather_var, _sel3, _tables, cube_corner0, extract_surface, grid_position, vertex_coords
+from .extract import cube_corner0, device_tables, extract_surface, grid_position, vertex_coords
+from .kernels import gather_var, per_variant, sel3
 
-_TET_TABLE: dict = {}
-
-
+@per_variant
 def _bridge_tables():
-    key = ("bridge", mi.variant())
-    if key not in _TET_TABLE:
-        c = tables.BRIDGE_CORNERS
-        axis = np.zeros(256, np.uint32)
-        for k in range(256):
-            if c[k, 0] >= 0:
-                axis[k] = int(np.nonzero(tables.AMBIGUOUS_DIRECTION[k])[0][0])
-        _TET_TABLE[key] = (mi.UInt32(np.maximum(c, 0).astype(np.uint32).ravel()),
-                           mi.UInt32(np.maximum(tables.BRIDGE_RING, 0).astype(np.uint32).ravel()),
-                           mi.Bool((c[:, 0] >= 0)), mi.UInt32(axis))
-    return _TET_TABLE[key]
+    c = tables.BRIDGE_CORNERS
+    axis = np.zeros(256, np.uint32)
+    for k in range(256):
+        if c[k, 0] >= 0:
+            axis[k] = int(np.nonzero(tables.AMBIGUOUS_DIRECTION[k])[0][0])
+    return (mi.UInt32(np.maximum(c, 0).astype(np.uint32).ravel()),
+            mi.UInt32(np.maximum(tables.BRIDGE_RING, 0).astype(np.uint32).ravel()),
+            mi.Bool((c[:, 0] >= 0)), mi.UInt32(axis))
 
 
 def _bridges(grid, keep, g_index, off_g):
@@ -89,10 +85,10 @@ def _bridges(grid, keep, g_index, off_g):
     x = [off_g + dr.gather(UInt32, g_index, v0 + dr.gather(UInt32, offset_t, dr.gather(UInt32, corners, c * 2 + k)))
          for k in (0, 1)]
     axis = dr.gather(UInt32, axis_t, c)
-    nb = cube + _sel3(axis, UInt32(grid.cube_strides[0]), UInt32(grid.cube_strides[1]),
+    nb = cube + sel3(axis, UInt32(grid.cube_strides[0]), UInt32(grid.cube_strides[1]),
                       UInt32(grid.cube_strides[2]))
     s_nb = dr.gather(UInt32, keep["cube_to_surf"], nb)
-    vert = _tables()["vert"]
+    vert = device_tables()["vert"]
     pts = []
     for j in range(4):
         which = dr.gather(UInt32, ring, (c * 4 + j) * 2)
@@ -110,12 +106,10 @@ def _bridges(grid, keep, g_index, off_g):
     return out
 
 
+@per_variant
 def _face_table():
-    key = mi.variant()
-    if key not in _TET_TABLE:
-        t = np.maximum(tables.FACE_EDGE_VERTEX, 0).astype(np.uint32)  # (256, 2, 12, 2)
-        _TET_TABLE[key] = mi.UInt32(t.ravel())
-    return _TET_TABLE[key]
+    t = np.maximum(tables.FACE_EDGE_VERTEX, 0).astype(np.uint32)  # (256, 2, 12, 2)
+    return mi.UInt32(t.ravel())
 
 
 @dataclass
@@ -229,7 +223,7 @@ def _concat_points(parts):
         n = dr.width(p)
         if n:
             active = (idx >= start) & (idx < start + n)
-            out += _gather_var(mi.Point3f, p, idx - start, active)
+            out += gather_var(mi.Point3f, p, idx - start, active)
         start += n
     return out
 
@@ -292,7 +286,7 @@ def extract_tets(grid, inp: dict, training: bool = False):
     lower_in = dr.gather(mi.Bool, keep["quad_lower_inside"], q)
     cube = dr.gather(UInt32, keep["surf"], qs)
     v0 = cube_corner0(grid, cube)[3]
-    step = _sel3(qa, UInt32(strides[0]), UInt32(strides[1]), UInt32(strides[2]))
+    step = sel3(qa, UInt32(strides[0]), UInt32(strides[1]), UInt32(strides[2]))
     apex = dr.select(lower_in, v0, v0 + step)
     apex_id = off_g + dr.gather(UInt32, g_index, apex)
     parts = [(faces.x, faces.z, faces.y, apex_id)]
@@ -383,3 +377,45 @@ def read_msh(path):
     except (ValueError, IndexError, KeyError) as e:
         raise ValueError(f"path: {path} is not a valid MSH 2.2 ASCII tetrahedral mesh ({e})") from None
     return nodes[:, 1:4], np.asarray(tets, np.int64).reshape(-1, 4)
+
+
+def canonical_faces(f):
+    """``f`` (F, 3) with each triangle rotated so its smallest index comes first
+    (the winding kept): triangles compare as tuples whatever their start."""
+    f = np.asarray(f)
+    r = np.argmin(f, axis=1)
+    idx = (r[:, None] + np.arange(3)[None, :]) % 3
+    return np.take_along_axis(f, idx, axis=1)
+
+
+def signed_volume(v, f):
+    """The volume a closed, outward-wound triangle mesh encloses (float64)."""
+    v = np.asarray(v, dtype=np.float64)
+    f = np.asarray(f)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def tet_mesh_stats(v, T, surf_v, surf_f, cell):
+    """What the tests and benchmarks check of a tet mesh ``(v, T)`` against
+    the surface ``(surf_v, surf_f)`` it should fill (float64):
+
+    ``vol`` (T,) signed tet volumes and their sum ``volume``; ``surface_volume``
+    the volume the surface encloses; ``boundary_faces`` the triangles in one
+    tet only; ``extra_boundary`` / ``missing_surface`` boundary triangles not
+    on the surface and surface triangles not on the boundary (by vertex index,
+    so only where both share ``v``); ``overfull_faces`` triangles in more than
+    two tets; ``max_edge_cells`` the longest tet edge in units of ``cell``."""
+    v, T = np.asarray(v), np.asarray(T)
+    a, b, c, d = (v[T[:, i]].astype(np.float64) for i in range(4))
+    vol = np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6
+    faces = np.concatenate([T[:, [0, 2, 1]], T[:, [0, 1, 3]], T[:, [0, 3, 2]], T[:, [1, 2, 3]]])
+    _, inv, cnt = np.unique(np.sort(faces, 1), axis=0, return_inverse=True, return_counts=True)
+    bnd = faces[cnt[inv.reshape(-1)] == 1]
+    sb = {tuple(x) for x in canonical_faces(bnd)}
+    ss = {tuple(x) for x in canonical_faces(surf_f)}
+    edges = np.concatenate([T[:, [i, j]] for i in range(4) for j in range(i + 1, 4)])
+    elen = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
+    return dict(vol=vol, volume=vol.sum(), surface_volume=signed_volume(surf_v, surf_f),
+                boundary_faces=int(np.sum(cnt == 1)), extra_boundary=len(sb - ss), missing_surface=len(ss - sb),
+                overfull_faces=int(np.sum(cnt > 2)), max_edge_cells=float(elen.max() / cell), n=len(T))

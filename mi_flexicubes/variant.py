@@ -59,7 +59,7 @@ def find_libllvm() -> list[tuple[int, str]]:
     return sorted(found.items(), reverse=True)
 
 
-def _prepare_llvm_path() -> None:
+def prepare_llvm_path() -> None:
     """Point Dr.Jit at the newest libLLVM >= 17 unless the user chose one."""
     if os.environ.get("DRJIT_LIBLLVM_PATH"):
         return
@@ -74,7 +74,7 @@ def llvm_version() -> tuple[int, int, int] | None:
 
     Calling this initialises the backend; call :func:`select_variant` (or at
     least import this module) first so that a suitable library is chosen."""
-    _prepare_llvm_path()
+    prepare_llvm_path()
     import drjit as dr
 
     if not dr.has_backend(dr.JitBackend.LLVM):
@@ -114,7 +114,7 @@ def select_variant(variant: str | None = None) -> str:
         RuntimeError: an LLVM variant was asked for and libLLVM is missing or
             older than 17 (instead of the process-killing LLVM crash).
     """
-    _prepare_llvm_path()
+    prepare_llvm_path()
     import mitsuba as mi
 
     if variant is None:
@@ -135,8 +135,5 @@ def select_variant(variant: str | None = None) -> str:
             raise ValueError(f"variant: {variant!r} needs a CUDA device and driver, and none is usable here; "
                              "use an llvm_ad_* variant")
     if mi.variant() != variant:
-        mi.set_variant(variant)
-    from .shape import register
-
-    register()
+        mi.set_variant(variant)  # the package's variant callback registers the shape plugin
     return variant

@@ -49,6 +49,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _bench_meshes import SHARED, mesh_path  # noqa: E402
 
 from mi_flexicubes import resources  # noqa: E402
+from mi_flexicubes.recon.diagnostics import edge_sites  # noqa: E402
 
 PAPER = dict(cd=4.87e-5, f1=0.70, ecd=0.71e-2, ef1=0.43, sa_lt_10deg_pct=1.97)
 
@@ -226,7 +227,8 @@ def checked_run(mesh, run_dir, cfg, option):
     reference is ``mesh``; exits naming ``option`` otherwise."""
     import dataclasses
 
-    from mi_flexicubes.fit import OUTPUT_OPTIONS, _sha
+    from mi_flexicubes.fit import OUTPUT_OPTIONS
+    from mi_flexicubes.recon.rundir import file_digest
 
     if not os.path.isfile(os.path.join(run_dir, "mesh.ply")):
         sys.exit(f"{option}: no finished run in {run_dir} (run without {option}, same options, first)")
@@ -244,7 +246,7 @@ def checked_run(mesh, run_dir, cfg, option):
     run_json = os.path.join(run_dir, "run.json")
     if os.path.isfile(run_json):
         with open(run_json) as fh:
-            ident, here = json.load(fh)["run"].get("reference_id"), _sha(mesh)
+            ident, here = json.load(fh)["run"].get("reference_id"), file_digest(mesh)
         if ident is not None and ident != here:
             diff.append(f"reference {ident} there, {here} ({mesh}) here")
     if diff:
@@ -405,67 +407,6 @@ def edge_seeds(a, write_section):
         "|---|---|---|---|---|---|---|---|---|---|",
         *rows,
     ]))
-
-
-def largest_turn(points, normals, at, radius=0.004, near=0.01):
-    """The largest angle in degrees between the normals of two samples
-    (``points`` (N, 3), unit ``normals`` (N, 3)) within ``radius`` of each
-    other, one of them within ``near`` of a point of ``at`` (M, 3): how
-    sharply the surface turns there, against the 78.5 degrees within 0.004
-    that make an edge point (0 where no sample is near)."""
-    from scipy.spatial import cKDTree
-
-    tree = cKDTree(points)
-    idx = np.unique(np.concatenate([np.asarray(i, np.int64) for i in tree.query_ball_point(at, near)]
-                                   + [np.zeros(0, np.int64)]))
-    best = 1.0
-    for i, nb in zip(idx, tree.query_ball_point(points[idx], radius)):
-        best = min(best, float(np.min(normals[nb] @ normals[i])))
-    return float(np.degrees(np.arccos(np.clip(best, -1.0, 1.0))))
-
-
-def edge_sites(v, f, rv, rf, seeds, link=0.03, dense=400_000, tau=0.005):
-    """Where the edge points of ``(v, f)`` and of the reference ``(rv, rf)``
-    lie, pooled over the samplings of :func:`mi_flexicubes.metrics.edge_metrics`
-    at ``seeds``: the pooled points of both, in the metrics' frame, joined
-    into sites where they lie within ``link`` of each other. Returns one
-    dict per site, largest first: ``center`` (3,), ``mesh_pct`` and
-    ``reference_pct`` (shares of each one's pooled edge points), ``turn_mesh``
-    and ``turn_reference`` (:func:`largest_turn` within 0.004 at the site's
-    points, on ``dense`` samples of each surface) and ``matched_pct`` (share
-    of the mesh's points there within ``tau`` of a pooled reference edge
-    point; None where it has none there)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
-
-    from mi_flexicubes.metrics import edge_points, normalized_samples
-
-    ea, eb = [], []
-    for k in seeds:
-        pa, na, pb, nb, _ = normalized_samples(v, f, rv, rf, seed=k)
-        ea.append(pa[edge_points(pa, na)])
-        eb.append(pb[edge_points(pb, nb)])
-    ea, eb = np.concatenate(ea), np.concatenate(eb)
-    pts = np.concatenate([ea, eb])
-    if not len(pts):
-        return []
-    pairs = cKDTree(pts).query_pairs(link, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(pts), len(pts)))
-    _, label = connected_components(graph, directed=False)
-    pa, na, pb, nb, _ = normalized_samples(v, f, rv, rf, n_points=dense, seed=0)
-    ref_tree = cKDTree(eb) if len(eb) else None
-    sites = []
-    for s in np.unique(label):
-        mine, theirs = label[:len(ea)] == s, label[len(ea):] == s
-        at = pts[label == s]
-        matched = (None if not mine.any() or ref_tree is None
-                   else 100.0 * float(np.mean(ref_tree.query(ea[mine])[0] < tau)))
-        sites.append(dict(center=at.mean(axis=0), mesh_pct=100.0 * mine.sum() / max(len(ea), 1),
-                          reference_pct=100.0 * theirs.sum() / max(len(eb), 1),
-                          turn_mesh=largest_turn(pa, na, at), turn_reference=largest_turn(pb, nb, at),
-                          matched_pct=matched, size=int(len(at))))
-    return sorted(sites, key=lambda d: -d["size"])
 
 
 def edge_sites_section(a, write_section, min_pct=5.0):

@@ -26,7 +26,6 @@ import time
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "tests"))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -48,7 +47,10 @@ def near_self_intersection(tm, bad, cell):
 
 
 def measure(meshes, cell):
-    from test_tets import tet_stats
+    from mi_flexicubes.tetmesh import tet_mesh_stats
+
+    def tet_stats(tm, cell):
+        return tet_mesh_stats(*tm.numpy(), *tm.surface.numpy(), cell)
 
     acc = dict(n=0, before=0, smooth=0, after=0, steiner=0, near=0, edge=0.0, seconds=0.0)
     for tm in meshes:
@@ -72,14 +74,33 @@ def measure(meshes, cell):
     return acc
 
 
+def random_field(res, seed, kind):
+    """``(resolution, flat SDF)``: uniform or binary random values, or a union
+    of random spheres in grid units, positive on the box boundary."""
+    r = (res,) * 3 if isinstance(res, int) else tuple(res)
+    n = tuple(x + 1 for x in r[::-1])  # (nz, ny, nx): C order is x fastest
+    rng = np.random.default_rng(seed)
+    if kind == "uniform":
+        s = rng.uniform(-1, 1, n)
+    elif kind == "binary":
+        s = rng.choice([-1.0, 1.0], n)
+    else:
+        z, y, x = np.meshgrid(*[np.arange(k) for k in n], indexing="ij")
+        s = np.full(n, np.inf)
+        for _ in range(rng.integers(1, 5)):
+            c = rng.uniform(0, 1, 3) * np.array(n[::-1])
+            s = np.minimum(s, np.sqrt((x - c[0]) ** 2 + (y - c[1]) ** 2 + (z - c[2]) ** 2) - rng.uniform(0.5, 3))
+    s[0], s[-1], s[:, 0], s[:, -1], s[:, :, 0], s[:, :, -1] = 1, 1, 1, 1, 1, 1
+    return r, s.astype(np.float32).ravel()
+
+
 def field_meshes(kind, res, sd, training, weighted, seeds=12):
     import mitsuba as mi
-    from test_manifold import _field
 
     import mi_flexicubes as mf
 
     for seed in range(seeds):
-        r, s = _field(res, seed, kind)
+        r, s = random_field(res, seed, kind)
         fc = mf.FlexiCubes(r)
         rng = np.random.default_rng(seed)
         kw = dict(deform=mi.Float(rng.normal(0, sd, 3 * fc.n_vertices).astype(np.float32)))

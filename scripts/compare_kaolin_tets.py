@@ -16,14 +16,13 @@ import sys
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "tests"))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
 def measure(v, T, surf_v, surf_f, cell):
     """The table's columns from :func:`helpers.tet_mesh_stats` (volumes and
     boundary triangles relative to the surface's)."""
-    from helpers import tet_mesh_stats
+    from mi_flexicubes.tetmesh import tet_mesh_stats
 
     st = tet_mesh_stats(v, T, surf_v, surf_f, cell)
     vol, sv = st["vol"], st["surface_volume"]

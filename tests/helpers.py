@@ -5,20 +5,14 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from mi_flexicubes.tetmesh import canonical_faces, signed_volume, tet_mesh_stats  # noqa: F401
+
 
 def match_vertices(va, vb, tol):
     """Index into vb of each vertex of va (matched by position), -1 if none within tol."""
     d, j = cKDTree(vb).query(va, distance_upper_bound=tol)
     j = np.where(np.isfinite(d), j, -1)
     return j
-
-
-def canonical_faces(f):
-    """Rotate each triangle so its smallest index comes first (keeps winding)."""
-    f = np.asarray(f)
-    r = np.argmin(f, axis=1)
-    idx = (r[:, None] + np.arange(3)[None, :]) % 3
-    return np.take_along_axis(f, idx, axis=1)
 
 
 def compare_meshes(va, fa, vb, fb, tol=1e-5):
@@ -54,38 +48,6 @@ def is_closed_manifold(f):
     """Every edge in exactly two faces, used once in each direction."""
     counts, dcounts = edge_face_counts(f)
     return bool(len(f) > 0 and np.all(counts == 2) and np.all(dcounts == 1))
-
-
-def signed_volume(v, f):
-    v = np.asarray(v, dtype=np.float64)
-    f = np.asarray(f)
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
-
-
-def tet_mesh_stats(v, T, surf_v, surf_f, cell):
-    """What the tet tests and benchmarks check of a tet mesh ``(v, T)`` against
-    the surface ``(surf_v, surf_f)`` it should fill (float64):
-
-    ``vol`` (T,) signed tet volumes and their sum ``volume``; ``surface_volume``
-    the volume the surface encloses; ``boundary_faces`` the triangles in one
-    tet only; ``extra_boundary`` / ``missing_surface`` boundary triangles not
-    on the surface and surface triangles not on the boundary (by vertex index,
-    so only where both share ``v``); ``overfull_faces`` triangles in more than
-    two tets; ``max_edge_cells`` the longest tet edge in units of ``cell``."""
-    v, T = np.asarray(v), np.asarray(T)
-    a, b, c, d = (v[T[:, i]].astype(np.float64) for i in range(4))
-    vol = np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6
-    faces = np.concatenate([T[:, [0, 2, 1]], T[:, [0, 1, 3]], T[:, [0, 3, 2]], T[:, [1, 2, 3]]])
-    _, inv, cnt = np.unique(np.sort(faces, 1), axis=0, return_inverse=True, return_counts=True)
-    bnd = faces[cnt[inv.reshape(-1)] == 1]
-    sb = {tuple(x) for x in canonical_faces(bnd)}
-    ss = {tuple(x) for x in canonical_faces(surf_f)}
-    edges = np.concatenate([T[:, [i, j]] for i in range(4) for j in range(i + 1, 4)])
-    elen = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
-    return dict(vol=vol, volume=vol.sum(), surface_volume=signed_volume(surf_v, surf_f),
-                boundary_faces=int(np.sum(cnt == 1)), extra_boundary=len(sb - ss), missing_surface=len(ss - sb),
-                overfull_faces=int(np.sum(cnt > 2)), max_edge_cells=float(elen.max() / cell), n=len(T))
 
 
 def assert_gradient_matches_central_differences(loss, arrays, name, grad, eps=1e-3, count=5):

@@ -1,16 +1,11 @@
-"""The crease diagnostics of scripts/bench_fit.py (``largest_turn``,
+"""The crease diagnostics of mi_flexicubes.recon.diagnostics (``largest_turn``,
 ``edge_sites``) on shapes whose creases are known."""
-
-import os
-import sys
 
 import numpy as np
 import trimesh
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scripts"))
-from bench_fit import edge_sites, largest_turn  # noqa: E402
-
-from mi_flexicubes.metrics import sample_surface  # noqa: E402
+from mi_flexicubes.metrics import sample_surface
+from mi_flexicubes.recon.diagnostics import edge_sites, largest_turn
 
 
 def test_largest_turn_is_the_dihedral_angle_at_a_crease_and_zero_on_a_face():

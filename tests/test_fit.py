@@ -573,3 +573,30 @@ def test_progress_is_a_bar_on_a_terminal_and_few_lines_in_a_log():
         bar.update(it, 0.5)
     out = term.getvalue()
     assert out.count("\r") == 5 and out.endswith("\n") and "10/10" in out
+
+
+def test_checkpoints_rely_on_the_adam_state_layout_they_were_written_for(tmp_path):
+    """The one place that reads Adam's moments (recon.rundir) checks their
+    layout: a Dr.Jit whose Optimizer.state differs fails loudly here, and
+    the moments written are the ones read back."""
+    import mitsuba as mi
+
+    from mi_flexicubes.recon.rundir import adam_moments, set_adam_moments
+
+    opt = mi.ad.Adam(lr=0.1)
+    opt["x"] = mi.Float([1.0, 2.0, 3.0])
+    import drjit as dr
+
+    dr.backward(dr.sum(dr.square(opt["x"])))
+    opt.step()
+    got = adam_moments(opt, "x")
+    assert set(got) == {"t", "m", "v"} and np.abs(got["m"]).max() > 0
+    other = mi.ad.Adam(lr=0.1)
+    other["x"] = mi.Float([1.0, 2.0, 3.0])
+    set_adam_moments(other, "x", got["t"], got["m"], got["v"])
+    again = adam_moments(other, "x")
+    for k in got:
+        assert np.allclose(got[k], again[k])
+    other.state["x"] = other.state["x"][:3]
+    with pytest.raises(RuntimeError, match="not laid out as in Dr.Jit 1.5"):
+        adam_moments(other, "x")

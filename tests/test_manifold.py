@@ -88,15 +88,15 @@ def test_without_inversion_the_mesh_would_be_non_manifold():
         _, s = _field(4, seed, "binary")
         mesh = mf.FlexiCubes(4).extract(s)
         assert is_closed_manifold(mesh.numpy()[1])
-        saved = extract._TABLE_CACHE.copy()
+        saved = extract.device_tables.cache.copy()
         try:
-            for key in extract._TABLE_CACHE:
-                extract._TABLE_CACHE[key] = dict(extract._TABLE_CACHE[key],
+            for key in extract.device_tables.cache:
+                extract.device_tables.cache[key] = dict(extract.device_tables.cache[key],
                                                  amb=extract.mi.UInt32(np.zeros(256, np.uint32)))
             broken = mf.FlexiCubes(4).extract(s).numpy()[1]
         finally:
-            extract._TABLE_CACHE.clear()
-            extract._TABLE_CACHE.update(saved)
+            extract.device_tables.cache.clear()
+            extract.device_tables.cache.update(saved)
         counts, _ = edge_face_counts(broken)
         if np.any(counts > 2):
             return
