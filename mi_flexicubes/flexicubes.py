@@ -126,8 +126,8 @@ class FlexiCubes:
                 of a fixed SDF; not differentiable, inference only).
             weight_scale: in (0, 1), the range of the weight activations.
             qef_reg_scale: > 0, pull of the QEF towards the centroid.
-            tetmesh: return a tetrahedral mesh of the inside instead
-                (:mod:`mi_flexicubes.tetmesh`); not with ``grad_func`` or ``features``.
+            tetmesh: return :meth:`extract_tets`'s tetrahedral mesh instead
+                (the flag of kaolin's API; prefer :meth:`extract_tets`).
             untangle: with ``tetmesh``, repair the tets that deformation
                 inverted (:meth:`~mi_flexicubes.tetmesh.FlexiCubesTetMesh.untangle`,
                 :mod:`mi_flexicubes.untangle`; nothing to do, and no cost beyond a
@@ -153,20 +153,43 @@ class FlexiCubes:
         inp = extraction_inputs(nv, nc, vs, cs, sdf=sdf, alpha=alpha, beta=beta, gamma=gamma, deform=deform,
                                 features=features, weight_scale=weight_scale)
         if tetmesh:
-            from .tetmesh import FlexiCubesTetMesh, extract_tets
-
-            tet, out = extract_tets(g, inp, training=training)
-            surface = result_mesh(out, False)
-            if tet is None:
-                return FlexiCubesTetMesh(vertices=mi.Point3f(), tets=mi.Vector4u(), num_surface_vertices=0,
-                                         surface=surface)
-            tm = FlexiCubesTetMesh(surface=surface, **tet)
-            if untangle and tm.num_inverted:
-                tm = tm.untangle()
-            return tm
+            return self._tets(inp, training, untangle)
         out = extract_surface(g, inp, training=training, grad_func=grad_func,
                               qef_reg_scale=float(qef_reg_scale))
         return result_mesh(out, features is not None)
+
+    def extract_tets(self, sdf, *, alpha=None, beta=None, gamma=None, deform=None, training: bool = False,
+                     weight_scale: float = 0.99, untangle: bool = True):
+        """A tetrahedral mesh of the inside ``sdf < 0`` (:mod:`mi_flexicubes.tetmesh`).
+
+        Returns a :class:`~mi_flexicubes.tetmesh.FlexiCubesTetMesh` whose
+        boundary is exactly the triangle set of its ``surface``: render that
+        surface with the tets (a simulation and a render then share one
+        boundary). It is the FlexiCubes surface of the same inputs with, in
+        the few quads where the tets need it, the other diagonal (see
+        :mod:`mi_flexicubes.tetmesh`, "apex split"); the dual vertices and
+        quads are :meth:`extract`'s (in training mode the midpoints of those
+        quads lie on that diagonal). Arguments as :meth:`extract`; ``untangle``
+        repairs the tets that deformation inverted, leaving the surface as it is.
+        """
+        g = self.grid
+        check_options(weight_scale, 1e-3, None, training)
+        inp = extraction_inputs(g.n_vertices, g.n_cubes, g.vertex_shape, g.cube_shape, sdf=sdf, alpha=alpha,
+                                beta=beta, gamma=gamma, deform=deform, weight_scale=weight_scale)
+        return self._tets(inp, training, untangle)
+
+    def _tets(self, inp, training, untangle):
+        from .tetmesh import FlexiCubesTetMesh, extract_tets
+
+        tet, out = extract_tets(self.grid, inp, training=training)
+        surface = result_mesh(out, False)
+        if tet is None:
+            return FlexiCubesTetMesh(vertices=mi.Point3f(), tets=mi.Vector4u(), num_surface_vertices=0,
+                                     surface=surface)
+        tm = FlexiCubesTetMesh(surface=surface, **tet)
+        if untangle and tm.num_inverted:
+            tm = tm.untangle()
+        return tm
 
 
 def result_mesh(out: dict, with_features: bool) -> FlexiCubesMesh:

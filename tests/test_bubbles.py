@@ -41,7 +41,9 @@ def test_a_flipped_vertex_is_a_12_triangle_bubble_and_removing_it_restores_the_m
     mask[[out, inside]] = False
     assert np.array_equal(fixed[mask], noisy[mask])
     v2, f2 = fc.extract(mi.Float(fixed)).numpy()
-    compare_meshes(v2, f2, *clean)
+    same = compare_meshes(v2, f2, *clean)
+    assert same["unmatched_a"] == same["unmatched_b"] == 0, same
+    assert same["faces_only_a"] == same["faces_only_b"] == 0 and same["n_faces_a"] == same["n_faces_b"], same
 
 
 def test_vertices_that_share_a_sign_with_a_neighbour_or_lie_on_the_boundary_stay():

@@ -269,3 +269,23 @@ def test_vertex_placement_moves_a_vertex_back_into_its_star():
     # within 0.2 of (1.3, 0.5, 0.5) the cube cannot be reached: nothing moves
     V_far = _place_vertices(V_out, V_out.copy(), T, 8, 0.2)
     assert (_np_volumes(V_far, T) <= 0).sum() <= (_np_volumes(V_out, T) <= 0).sum()
+
+
+@pytest.mark.parametrize("training", [False, True])
+def test_extract_tets_is_bounded_by_its_surface(training):
+    """``extract_tets``: the tets' boundary is exactly the triangle set of the
+    surface it returns, which has ``extract``'s vertices and quads (only some
+    diagonals differ) and encloses the same volume as the tets."""
+    fc = mf.FlexiCubes(16)
+    s = dr.norm(fc.grid_vertices) - 0.6 + 0.05 * dr.sin(7 * fc.grid_vertices.x)
+    tm = fc.extract_tets(s, training=training)
+    st = tet_stats(tm, float(fc.grid.cell.max()))
+    assert st["n"] > 0 and st["extra_boundary"] == 0 and st["missing_surface"] == 0
+    assert st["volume"] == pytest.approx(st["surface_volume"], rel=1e-5)
+    plain = fc.extract(s, training=training)
+    vs, fs = tm.surface.numpy()
+    vp, fp = plain.numpy()
+    n = plain.num_dual_vertices  # in training, the midpoints of re-split quads move onto the diagonal
+    assert len(vs) == len(vp) and np.allclose(vs[:n], vp[:n]) and len(fs) == len(fp)
+    old = fc.extract(s, training=training, tetmesh=True)
+    assert np.array_equal(old.numpy()[1], tm.numpy()[1])  # the kaolin-style flag: the same mesh
