@@ -56,7 +56,8 @@ gradient through a private copy of the extraction's graph,
 and then *re-arms* the buffer (a new output of the operation, the same
 values and memory). Dr.Jit's ``dr.backward`` deletes the edges it traverses,
 so a graph from the parameters to the vertices could be differentiated only
-once; re-arming makes every backward pass reach the parameters. All the
+once; re-arming makes every backward pass reach the parameters (forward
+mode, ``dr.forward_to``, pushes tangents through the same graph). All the
 usual loops are therefore correct: one ``dr.backward`` per view after
 ``mi.render(scene, params, sensor=i)``, one backward of a summed loss, or
 several renders per step. ``shape.l_dev`` (the L_dev regulariser of each
@@ -209,6 +210,26 @@ class _Link:
             return grads
 
 
+    def jvp(self, g_params: dict):
+        """``(buffer, l_dev)`` tangents for the parameters' tangents ``g_params``
+        (name -> array; those of other widths, or absent, count as zero)."""
+        with dr.resume_grad():
+            seeds = []
+            for k, v in self.private.items():
+                g = g_params.get(k)
+                if g is not None and dr.width(g) == dr.width(v):
+                    dr.set_grad(v, g)
+                    seeds.append(v)
+            if not seeds:
+                return dr.zeros(mi.Float, dr.width(self.flat)), dr.zeros(mi.Float, dr.width(self.l_dev))
+            dr.enqueue(dr.ADMode.Forward, *seeds)
+            dr.traverse(dr.ADMode.Forward, flags=dr.ADFlag.ClearInterior | dr.ADFlag.AllowNoGrad)
+            out = (dr.grad(self.flat), dr.grad(self.l_dev))
+            for v in seeds + [self.flat, self.l_dev]:
+                dr.clear_grad(v)
+            return out
+
+
 class _ExtractOp(dr.CustomOp):
     """``(vertex buffer, l_dev)`` of the shape as a function of its five
     parameters; see the module docstring ("Gradients")."""
@@ -216,6 +237,10 @@ class _ExtractOp(dr.CustomOp):
     def eval(self, link, sdf, alpha, beta, gamma, deform):
         self.link = link
         return link.buffer, link.l_dev_value
+
+    def forward(self):
+        self.set_grad_out(self.link.jvp({k: self.grad_in(k) for k in self.link.private}))
+        self.link.arm()
 
     def backward(self):
         g_buffer, g_l_dev = self.grad_out()

@@ -258,3 +258,19 @@ def test_a_grid_too_large_for_the_machine_is_refused_before_allocating():
         mi.load_dict({"type": "scene", "o": {"type": "flexicubes", "resolution": 700}})
     with pytest.raises(Exception, match="resolution: a 800x800x800 grid needs"):
         mi.load_dict({"type": "scene", "o": {"type": "flexicubes", "resolution": 800}})
+
+
+def test_forward_mode_agrees_with_backward_mode():
+    """A tangent of the SDF pushed forward through the shape gives the
+    directional derivative that the backward gradient predicts."""
+    scene, params, opt = _scene()
+    shape = scene.shapes()[0]
+    dr.backward(_vertex_loss(shape.differentiable_vertices(), shape.l_dev))
+    g = dr.grad(opt["object.sdf"]).numpy()
+    direction = np.random.default_rng(3).normal(size=len(g)).astype(np.float32)
+    for k in ("deform", "alpha"):  # their backward gradients would count as tangents too
+        dr.clear_grad(opt[f"object.{k}"])
+    dr.set_grad(opt["object.sdf"], mi.Float(direction))
+    loss = _vertex_loss(shape.differentiable_vertices(), shape.l_dev)
+    dr.forward_to(loss)
+    assert float(dr.grad(loss)[0]) == pytest.approx(float(np.dot(g, direction)), rel=1e-3)
