@@ -5,6 +5,7 @@ import os
 import re
 
 import numpy as np
+import pytest
 import trimesh
 
 from mi_flexicubes.cli import main
@@ -45,6 +46,8 @@ def test_readme_commands_and_ci_agree():
     ci = open(os.path.join(ROOT, ".ci", "run")).read()
     assert cmds[1] in ci
 
+
+@pytest.mark.slow
 
 def test_demo_reconstructs(tmp_path, capsys):
     out = tmp_path / "demo"

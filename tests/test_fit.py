@@ -10,6 +10,8 @@ from mi_flexicubes import resources
 from mi_flexicubes.fit import FitConfig, Reconstruction, RunError, fit
 from mi_flexicubes.metrics import mesh_metrics
 
+pytestmark = pytest.mark.slow  # every test here runs a fit
+
 SPOT = resources.demo_mesh()
 
 

@@ -56,6 +56,8 @@ def test_unrefined_octree_is_the_uniform_grid():
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), kind=st.sampled_from(["uniform", "binary", "spheres"]),
        training=st.booleans())
+@pytest.mark.slow
+
 def test_closed_manifold_on_random_fields_over_random_octrees(seed, kind, training):
     tree, rng = _random_tree(seed)
     s = _field(tree, rng, kind)

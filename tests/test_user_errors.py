@@ -98,6 +98,8 @@ def test_empty_masks_are_refused(images, tmp_path, capsys):
     assert rc == 2 and "view 2" in _one_line(err) and "the mask is empty" in err
 
 
+@pytest.mark.slow
+
 def test_a_good_image_folder_fits(images, tmp_path):
     rep = fit(str(images), str(tmp_path / "ok"), FitConfig(res=12, iters=30, batch=2, spp=2, snapshot_every=0,
                                                              lr_sdf=0.02), progress=False)
@@ -165,6 +167,8 @@ def test_version(capsys):
     assert e.value.code == 0 and capsys.readouterr().out.strip() == f"mi-flexicubes {mi_flexicubes.__version__}"
 
 
+@pytest.mark.slow
+
 def test_a_fit_far_from_its_views_fails_and_keeps_its_outputs(tmp_path, capsys):
     out = tmp_path / "o"
     rc, err = _run(["fit", SPOT, "--out", str(out), "--min-iou", "0.999"] + SMALL, capsys)
@@ -172,6 +176,8 @@ def test_a_fit_far_from_its_views_fails_and_keeps_its_outputs(tmp_path, capsys):
     m = json.loads((out / "metrics.json").read_text())
     assert m["converged"] is False and "warning" in m and (out / "mesh.ply").exists()
 
+
+@pytest.mark.slow
 
 def test_resume_with_fewer_iterations_is_refused(tmp_path, capsys):
     out = tmp_path / "o"
@@ -182,6 +188,8 @@ def test_resume_with_fewer_iterations_is_refused(tmp_path, capsys):
     assert rc == 2 and "--iters: the run in" in _one_line(err) and "has done 4 iterations" in err
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == before
 
+
+@pytest.mark.slow
 
 def test_the_frame_maps_a_checkpoint_back_to_the_reference(tmp_path):
     import mitsuba as mi
@@ -205,6 +213,8 @@ def test_the_frame_maps_a_checkpoint_back_to_the_reference(tmp_path):
     assert np.allclose(np.sort(mapped, 0), np.sort(np.asarray(mesh.vertices), 0), atol=1e-4)
 
 
+@pytest.mark.slow
+
 def test_a_start_up_killed_before_the_first_checkpoint_starts_again(tmp_path):
     cfg = FitConfig(res=12, iters=3, views=3, image_size=32, batch=2, spp=2, snapshot_every=0)
     out = tmp_path / "o"
@@ -219,6 +229,8 @@ def test_a_start_up_killed_before_the_first_checkpoint_starts_again(tmp_path):
     with pytest.raises(RunError, match="already holds this run"):
         Reconstruction(SPOT, str(out), cfg)
 
+
+@pytest.mark.slow
 
 def test_sigint_during_start_up_exits_130_with_a_true_hint(tmp_path):
     out = tmp_path / "o"
