@@ -57,8 +57,10 @@ randomness depends only on the seed and the iteration).
 
 Outputs in ``out``: ``mesh.ply`` and ``mesh.obj`` (inference split, in the
 reference's coordinates), ``metrics.json``, ``references/`` (EXR),
-``renders/`` (PNG: reference | reconstruction | difference per view),
-``evolution.png``, ``checkpoint.npz`` and ``run.json``.
+``renders/`` (PNG per view: reference and reconstruction shaded, mask
+difference, depth error; :mod:`.pictures`), ``evolution.png`` (the snapshot
+meshes shaded with their wireframe), ``losses.png``, ``losses.csv``,
+``checkpoint.npz`` and ``run.json``.
 """
 
 from __future__ import annotations
@@ -909,7 +911,7 @@ class Reconstruction:
             tmp = path + ".tmp" + os.path.splitext(name)[1]
             tm.export(tmp)
             os.replace(tmp, path)
-        self._write_renders()
+        self._write_renders(((v - self.center) * self.scale, f))
         iou = self._mask_iou()
         self._set_mesh(training=True)
         report = {"iterations": self.cfg.iters, "history_columns": ["iteration", "loss", "mask", "depth",
@@ -941,6 +943,7 @@ class Reconstruction:
         hist = np.asarray(self.history)
         np.savetxt(os.path.join(self.out, "losses.csv"), hist, delimiter=",",
                    header=",".join(report["history_columns"]), comments="")
+        self._write_losses_png(hist, report["history_columns"])
         return report
 
     def _write_tets(self, sdf):
@@ -966,25 +969,43 @@ class Reconstruction:
             ious.append(float((m & r).sum() / max((m | r).sum(), 1)))
         return float(np.mean(ious))
 
-    def _write_renders(self):
+    def _write_renders(self, mesh=None):
+        """``renders/view_NNN.png`` (per view: reference and reconstruction
+        shaded, mask difference, depth error; at least :data:`PICTURE_SIZE`
+        pixels tall) and ``evolution.png`` (the snapshot meshes and the final
+        one, shaded with their wireframe); ``mesh`` the final mesh
+        ``(vertices, faces)`` in the grid frame (default: the scene's)."""
+        from . import pictures as P
+
+        if mesh is None:
+            mesh = self.shape.result.numpy()
+        v, f = (np.asarray(a) for a in mesh)
         d = os.path.join(self.out, "renders")
         os.makedirs(d, exist_ok=True)
-        for i in range(len(self.poses)):
-            m = R.render_mask(self.scene, i, spp=16, seed=2000 + i).numpy()
-            r = self.ref_mask[i]
-            row = np.concatenate([r, m, np.abs(r - m)], axis=1)
-            _write_png(os.path.join(d, f"view_{i:03d}.png"), row)
-        if self.snapshots:
-            strip = np.concatenate([s for _, s in self.snapshots[-12:]], axis=1)
-            _write_png(os.path.join(self.out, "evolution.png"), strip)
+        size = max(PICTURE_SIZE, int(self.size))
+        fit_caster = P._Caster(v, f)
+        ref_caster = None if self.ref_mesh is None else P._Caster(*self.ref_mesh)
+        for i, T in enumerate(self.poses):
+            img = P.view_panels((v, f), T, self.fov, size, ref_mesh=self.ref_mesh, ref_mask=self.ref_mask[i],
+                                ref_depth=None if self.ref_depth is None else self.ref_depth[i],
+                                title=f"view {i}", fit_caster=fit_caster, ref_caster=ref_caster)
+            P.write_png(os.path.join(d, f"view_{i:03d}.png"), img)
+        snaps = [(it, path) for it, path in P.snapshot_meshes(self.out) if it < self.cfg.iters]
+        if snaps:
+            frames = [(f"iteration {it}", path) for it, path in P.pick_evenly(snaps, EVOLUTION_FRAMES - 1)]
+            frames.append((f"final ({self.cfg.iters})", (v / self.scale + self.center, f)))
+            P.write_png(os.path.join(self.out, "evolution.png"),
+                        P.evolution(frames, self.center, self.scale, max_frames=EVOLUTION_FRAMES))
+
+    def _write_losses_png(self, hist, columns):
+        from . import pictures as P
+
+        if len(hist):
+            P.write_png(os.path.join(self.out, "losses.png"), P.losses_plot(hist, columns))
 
 
-def _write_png(path, gray):
-    arr = (np.clip(gray, 0, 1) * 255).astype(np.uint8)
-    bmp = mi.Bitmap(arr, mi.Bitmap.PixelFormat.Y)
-    tmp = path + ".tmp.png"
-    bmp.write(tmp)
-    os.replace(tmp, path)
+#: the least height of the pictures in ``renders/``; the most frames of ``evolution.png``
+PICTURE_SIZE, EVOLUTION_FRAMES = 256, 8
 
 
 def fit(reference: str, out: str, cfg: FitConfig | None = None, resume: bool = False,
