@@ -79,8 +79,8 @@ def _camera_rays(to_world, fov, size, ss=1):
     t = np.tan(np.radians(fov) / 2)
     c = (np.arange(n) + 0.5) / n
     x, y = np.meshgrid(t * (1 - 2 * c), t * (1 - 2 * c))
-    d = np.stack([x.ravel(), y.ravel(), np.ones(n * n)], 1) @ T[:3, :3].T
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d = np.stack([x.ravel(), y.ravel(), np.ones(n * n)], 1).astype(np.float32) @ T[:3, :3].T.astype(np.float32)
+    d /= np.sqrt(np.einsum("ij,ij->i", d, d))[:, None]
     return T[:3, 3].copy(), d
 
 
@@ -113,25 +113,48 @@ class _Caster:
         if not self.empty:
             self.scene = mi.load_dict({"type": "scene", "object": mesh_shape(vertices, faces)})
             self.face_normals = _face_normals(vertices, faces)
+        self._last = (None, None)
 
     def cast(self, to_world, fov, size, ss=1):
         """Per sub-pixel: hit mask, distance, world normal of the hit face
-        (flat), each flattened, and the ray directions."""
+        (flat), each flattened, and the ray directions (the last camera's
+        kept: shading, coverage and depth of one view share a cast)."""
+        key = (np.asarray(to_world, np.float64).tobytes(), float(fov), int(size), int(ss))
+        if self._last[0] != key:
+            self._last = (key, self._cast(to_world, fov, size, ss))
+        return self._last[1]
+
+    def _cast(self, to_world, fov, size, ss):
+        import drjit as dr
         import mitsuba as mi
 
-        o, d = _camera_rays(to_world, fov, size, ss)
-        n = len(d)
+        T = np.asarray(to_world, np.float64)
+        n = int(size) * int(ss)
         if self.empty:
-            return np.zeros(n, bool), np.zeros(n), np.zeros((n, 3)), d
-        ray = mi.Ray3f(mi.Point3f(*[mi.Float(np.full(n, c, np.float32)) for c in o]),
-                       mi.Vector3f(*[mi.Float(d[:, k].astype(np.float32)) for k in range(3)]))
+            _, d = _camera_rays(to_world, fov, size, ss)
+            return np.zeros(n * n, bool), np.zeros(n * n, np.float32), np.zeros((n * n, 3), np.float32), d
+        # the rays of _camera_rays, generated in the kernel that casts them
+        idx = dr.arange(mi.UInt32, n * n)
+        row = idx // n
+        col = idx - row * n
+        t = float(np.tan(np.radians(fov) / 2))
+        lx = t * (1.0 - 2.0 * (mi.Float(col) + 0.5) / n)
+        ly = t * (1.0 - 2.0 * (mi.Float(row) + 0.5) / n)
+        Rm = T[:3, :3]
+        d = dr.normalize(mi.Vector3f(*[float(Rm[k, 0]) * lx + float(Rm[k, 1]) * ly + float(Rm[k, 2])
+                                       for k in range(3)]))
+        ray = mi.Ray3f(mi.Point3f(*[float(c) for c in T[:3, 3]]), d)
         si = self.scene.ray_intersect(ray)
-        hit = np.asarray(si.is_valid().numpy(), bool)
-        t = np.where(hit, np.asarray(si.t.numpy(), np.float64), 0.0)
+        hit_j = si.is_valid()
+        nd_j = dr.select(hit_j, dr.dot(si.n, d), 0.0)
+        dr.eval(hit_j, si.t, si.prim_index, d, nd_j)
+        hit = np.asarray(hit_j.numpy(), bool)
+        tt = np.where(hit, np.asarray(si.t.numpy(), np.float32), 0.0).astype(np.float32)
         prim = np.asarray(si.prim_index.numpy(), np.int64)
-        nrm = np.zeros((n, 3))
+        nrm = np.zeros((n * n, 3), np.float32)
         nrm[hit] = self.face_normals[prim[hit]]
-        return hit, t, nrm, d
+        dd = np.stack([np.asarray(c.numpy(), np.float32) for c in (d.x, d.y, d.z)], 1)
+        return hit, tt, nrm, dd
 
 
 def _face_normals(vertices, faces):
@@ -139,7 +162,7 @@ def _face_normals(vertices, faces):
     f = np.asarray(faces, np.int64)
     n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     ln = np.linalg.norm(n, axis=1, keepdims=True)
-    return n / np.where(ln > 0, ln, 1.0)
+    return (n / np.where(ln > 0, ln, 1.0)).astype(np.float32)
 
 
 def _downsample(a, ss):
@@ -180,20 +203,21 @@ def shaded(vertices, faces, to_world, fov=DEFAULT_FOV, size=256, mode="shaded", 
         col = (nrm + 1.0) / 2.0
     else:
         T = np.asarray(to_world, np.float64)
-        lw = T[:3, :3] @ (np.asarray(light, np.float64) / np.linalg.norm(light))
-        facing = np.where((np.sum(nrm * d, 1) > 0)[:, None], -nrm, nrm)  # two-sided
-        lam = np.clip(facing @ lw, 0.0, None)
+        lw = (T[:3, :3] @ (np.asarray(light, np.float64) / np.linalg.norm(light))).astype(np.float32)
+        nd = np.einsum("ij,ij->i", nrm, d)
+        flip = np.where(nd > 0, -1.0, 1.0).astype(np.float32)  # two-sided
+        lam = np.clip((nrm @ lw) * flip, 0.0, None)
         # a little view-dependent term keeps faces turned from the light readable
-        view = np.clip(-np.sum(facing * d, 1), 0.0, None)
+        view = np.abs(nd)
         g = ambient + albedo * lam * 0.85 + 0.12 * view
         col = np.repeat(np.clip(g, 0, 1)[:, None], 3, 1)
-    bg = np.asarray(BACKGROUND, np.float64) / 255
-    img = np.where(hit[:, None], col, bg).reshape(n_px, n_px, 3)
+    bg = np.asarray(BACKGROUND, np.float32) / 255
+    img = np.where(hit[:, None], col.astype(np.float32), bg).reshape(n_px, n_px, 3)
     if wireframe and not caster.empty:
         wire = _wire_coverage(vertices, faces, to_world, fov, n_px, t.reshape(n_px, n_px), hit.reshape(n_px, n_px),
                               width=max(1, ss // 2 + (ss > 1)))
         a = 0.75 * wire[..., None]
-        img = img * (1 - a) + a * (np.asarray(WIRE, np.float64) / 255)
+        img = img * (1 - a) + a * (np.asarray(WIRE, np.float32) / 255)
     return (np.clip(_downsample(img, ss), 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
@@ -235,7 +259,7 @@ def _wire_coverage(vertices, faces, to_world, fov, n, depth, hit, width=1):
     pad = np.pad(far, 1, mode="edge")
     nb = np.max([pad[i:i + n, j:j + n] for i in range(3) for j in range(3)], axis=0)
     visible = pd <= nb[y, x] * 1.004 + 1e-4
-    out = np.zeros((n, n))
+    out = np.zeros((n, n), np.float32)
     out[y[visible], x[visible]] = 1.0
     for _ in range(width - 1):
         grown = out.copy()
@@ -324,11 +348,12 @@ def mask_difference(ref, fit) -> np.ndarray:
     return np.clip(img + 0.5, 0, 255).astype(np.uint8)
 
 
-def depth_error(ref_depth, ref_hit, fit_depth, fit_hit, scale=None, unit=OBJECT_SIZE):
+def depth_error(ref_depth, ref_hit, fit_depth, fit_hit, scale=None, unit=OBJECT_SIZE, ss=1):
     """(H, W, 3) uint8: ``|fit - ref|`` depth where both hit, as a percentage
     of ``unit`` (the object's size) on :func:`colormap` up to ``scale`` (the
     99th percentile by default), a dark grey where only one hits, with a
-    colour bar and its range drawn in. Returns ``(image, scale)``."""
+    colour bar and its range drawn in; inputs at ``ss`` times the output's
+    size (averaged down). Returns ``(image, scale)``."""
     from PIL import Image, ImageDraw
 
     both = ref_hit & fit_hit
@@ -340,8 +365,9 @@ def depth_error(ref_depth, ref_hit, fit_depth, fit_hit, scale=None, unit=OBJECT_
     img[:] = np.asarray(BACKGROUND, np.float64) / 255
     img[ref_hit ^ fit_hit] = 0.3
     img[both] = colormap(err[both] / scale)
-    h, w = err.shape
-    out = (img * 255 + 0.5).astype(np.uint8)
+    img = _downsample(img, ss)
+    h, w = img.shape[:2]
+    out = (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
     # the colour bar, bottom right
     bw, bh = max(8, w // 24), h // 2
     x0, y0 = w - bw - 8, h - bh - 10
@@ -473,22 +499,26 @@ def view_panels(fit_mesh, to_world, fov, size, ref_mesh=None, ref_mask=None, ref
     frame; ``ref_mask`` / ``ref_depth`` (h, h) images at the fit's size;
     the casters (one scene per mesh) may be given to be reused over views."""
     fv, ff = fit_mesh
+    ss = 2
+    n = size * ss
     fc = fit_caster or _Caster(fv, ff)
-    fit_img = shaded(fv, ff, to_world, fov, size, caster=fc)
-    fit_cov = coverage_image(fv, ff, to_world, fov, size, ss=2, caster=fc)
-    fit_d, fit_hit = depth_image(fv, ff, to_world, fov, size, caster=fc)
+    fit_img = shaded(fv, ff, to_world, fov, size, ss=ss, caster=fc)
+    fit_hit, fit_d, _, _ = fc.cast(to_world, fov, size, ss)
+    fit_hit, fit_d = fit_hit.reshape(n, n), fit_d.reshape(n, n)
+    fit_cov = _downsample(fit_hit.astype(np.float32), ss)
     if ref_mesh is not None:
         rc = ref_caster or _Caster(*ref_mesh)
-        ref_img = shaded(*ref_mesh, to_world, fov, size, caster=rc)
-        ref_cov = coverage_image(*ref_mesh, to_world, fov, size, ss=2, caster=rc)
-        ref_d, ref_hit = depth_image(*ref_mesh, to_world, fov, size, caster=rc)
+        ref_img = shaded(*ref_mesh, to_world, fov, size, ss=ss, caster=rc)
+        ref_hit, ref_d, _, _ = rc.cast(to_world, fov, size, ss)
+        ref_hit, ref_d = ref_hit.reshape(n, n), ref_d.reshape(n, n)
+        ref_cov = _downsample(ref_hit.astype(np.float32), ss)
         ref_name = "reference"
     else:
         ref_img = grey(upsample(ref_mask, size))
-        ref_cov = upsample(ref_mask, size).astype(np.float64)
+        ref_cov = upsample(ref_mask, size).astype(np.float32)
         ref_name = "reference mask"
         if ref_depth is not None:
-            ref_d = upsample(ref_depth, size).astype(np.float64)
+            ref_d = upsample(ref_depth, n).astype(np.float32)
             ref_hit = ref_d > 0
         else:
             ref_d = ref_hit = None
@@ -497,7 +527,7 @@ def view_panels(fit_mesh, to_world, fov, size, ref_mesh=None, ref_mask=None, ref
     diff = label(diff, "missing", (6, 4 + 1.6 * lab), lab, MISSING)
     diff = label(diff, "extra", (6, 4 + 3.0 * lab), lab, EXTRA)
     if ref_d is not None:
-        err, _ = depth_error(ref_d, ref_hit, fit_d, fit_hit)
+        err, _ = depth_error(ref_d, ref_hit, fit_d, fit_hit, ss=ss)
         err_name = "|depth error|, % of size"
     else:
         err = np.empty((size, size, 3), np.uint8)
