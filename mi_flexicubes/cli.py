@@ -1,4 +1,4 @@
-"""Command line: ``mi-flexicubes demo | fit | extract | shapes``.
+"""Command line: ``mi-flexicubes demo | fit | extract | shapes | render``.
 
 * ``demo``: a short reconstruction of the bundled Spot mesh (32^3, 300
   iterations, 8 views of 64^2 by default), with its mesh, renders and metrics
@@ -8,7 +8,10 @@
 * ``extract``: sample a built-in SDF, extract the FlexiCubes mesh (on an
   adaptive octree with ``--levels``), write a PLY and print its statistics;
 * ``shapes``: ``extract`` for the torus, the sphere and (with QEF) the
-  rotated cube.
+  rotated cube;
+* ``render``: a shaded PNG of a mesh file or of a run folder's final mesh
+  (:mod:`mi_flexicubes.pictures`), optionally with its wireframe or as a
+  turntable of views.
 
 Exit status: 0 done; 2 bad usage or input (a one-line message naming the
 flag or file); 3 a result that is not usable (a fit that did not converge, an
@@ -234,6 +237,33 @@ def cmd_fit(args):
     return _report_failure("fit", report, args.out)
 
 
+def cmd_render(args):
+    if not 16 <= args.size <= 4096:
+        raise UsageError(f"--size: expected an integer in [16, 4096], got {args.size}")
+    if not 0 <= args.turntable <= 64:
+        raise UsageError(f"--turntable: expected an integer in [0, 64] (0: one view), got {args.turntable}")
+    if not args.out.lower().endswith(".png"):
+        raise UsageError(f"--out: expected a .png file name, got {args.out}")
+    path = args.path
+    if not os.path.exists(path):
+        raise UsageError(f"PATH: no such file or folder {path}")
+    _select_variant(args)
+    from . import pictures as P
+
+    mode = "normals" if args.normals else "shaded"
+    try:
+        if os.path.isdir(path):
+            img = P.run_picture(path, args.size, args.wireframe, args.turntable, mode)
+        else:
+            v, f = P.load_mesh(path)
+            img = P.mesh_picture(P.normalize(v), f, args.size, args.wireframe, args.turntable, mode)
+    except ValueError as e:
+        raise UsageError(f"PATH: {e}") from None
+    P.write_png(args.out, img)
+    print(f"wrote {args.out} ({img.shape[1]}x{img.shape[0]})")
+    return 0
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors and exit status 2."""
 
@@ -290,13 +320,26 @@ def build_parser() -> argparse.ArgumentParser:
     fp.add_argument("--resume", action="store_true", help="continue the run saved in --out (a finished run: "
                     "write its outputs again, with --tets and --drop-bubbles as given)")
     add_arguments(fp)
+
+    rp = sub.add_parser("render", parents=[common], formatter_class=fmt,
+                        help="a shaded picture (PNG) of a mesh file or of a run's final mesh",
+                        description="Render a mesh file, or the final mesh of a run folder (mesh.ply, in the "
+                                    "run's frame), shaded from a default three-quarter camera, to a PNG.")
+    rp.add_argument("path", metavar="PATH", help="a mesh file (.ply, .obj, ...) or a run folder of `fit`/`demo`")
+    rp.add_argument("--out", required=True, help="the PNG file to write")
+    rp.add_argument("--wireframe", action="store_true", help="overlay the visible edges of the triangulation")
+    rp.add_argument("--normals", action="store_true", help="colour by the surface normals instead of shading")
+    rp.add_argument("--turntable", type=int, default=0, metavar="N",
+                    help="N views around the vertical axis in one picture (rows of at most 4); 0: one view")
+    rp.add_argument("--size", type=int, default=512, help="width and height of each view in pixels")
     return p
 
 
 def main(argv=None):
     p = build_parser()
     args = p.parse_args(argv)
-    commands = {"extract": cmd_extract, "shapes": cmd_shapes, "demo": cmd_demo, "fit": cmd_fit}
+    commands = {"extract": cmd_extract, "shapes": cmd_shapes, "demo": cmd_demo, "fit": cmd_fit,
+                "render": cmd_render}
     try:
         return commands[args.cmd](args)
     except UsageError as e:
