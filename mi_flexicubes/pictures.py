@@ -551,7 +551,8 @@ def losses_plot(path_or_array, columns=None, size=(720, 420)) -> np.ndarray:
         data = np.loadtxt(path_or_array, delimiter=",", skiprows=1, ndmin=2)
         columns = columns or header
     else:
-        data = np.asarray(path_or_array, np.float64).reshape(len(path_or_array), -1)
+        data = np.asarray(path_or_array, np.float64)
+        data = data.reshape(len(data), -1) if data.size else np.zeros((0, 1))
         columns = columns or ["iteration"] + [f"c{i}" for i in range(1, data.shape[1])]
     W, H = size
     im = Image.new("RGB", (W, H), (255, 255, 255))
