@@ -514,7 +514,8 @@ def view_panels(fit_mesh, to_world, fov, size, ref_mesh=None, ref_mask=None, ref
         ref_cov = _downsample(ref_hit.astype(np.float32), ss)
         ref_name = "reference"
     else:
-        ref_img = grey(upsample(ref_mask, size))
+        m = np.clip(upsample(ref_mask, size), 0, 1)[..., None]
+        ref_img = (np.asarray(BACKGROUND) * (1 - m) + 200.0 * m + 0.5).astype(np.uint8)
         ref_cov = upsample(ref_mask, size).astype(np.float32)
         ref_name = "reference mask"
         if ref_depth is not None:
