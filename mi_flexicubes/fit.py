@@ -992,7 +992,7 @@ class Reconstruction:
             P.write_png(os.path.join(d, f"view_{i:03d}.png"), img)
         snaps = [(it, path) for it, path in P.snapshot_meshes(self.out) if it < self.cfg.iters]
         if snaps:
-            frames = [(f"iteration {it}", path) for it, path in P.pick_evenly(snaps, EVOLUTION_FRAMES - 1)]
+            frames = [(f"iteration {it}", path) for it, path in snaps]
             frames.append((f"final ({self.cfg.iters})", (v / self.scale + self.center, f)))
             P.write_png(os.path.join(self.out, "evolution.png"),
                         P.evolution(frames, self.center, self.scale, max_frames=EVOLUTION_FRAMES))

@@ -168,8 +168,12 @@ def _face_normals(vertices, faces):
 def _downsample(a, ss):
     if ss == 1:
         return a
-    h = a.shape[0] // ss
-    return a.reshape(h, ss, h, ss, *a.shape[2:]).mean(axis=(1, 3))
+    out = a[0::ss, 0::ss].astype(np.float32)
+    for i in range(ss):
+        for j in range(ss):
+            if i or j:
+                out += a[i::ss, j::ss]
+    return out * np.float32(1.0 / (ss * ss))
 
 
 def depth_image(vertices, faces, to_world, fov, size, caster=None):
@@ -257,7 +261,10 @@ def _wire_coverage(vertices, faces, to_world, fov, n, depth, hit, width=1):
     # 3x3 neighbourhood (grazing faces, silhouettes) with a relative margin
     far = np.where(hit, depth, np.inf)
     pad = np.pad(far, 1, mode="edge")
-    nb = np.max([pad[i:i + n, j:j + n] for i in range(3) for j in range(3)], axis=0)
+    nb = pad[1:n + 1, 1:n + 1].copy()
+    for i in range(3):
+        for j in range(3):
+            np.maximum(nb, pad[i:i + n, j:j + n], out=nb)
     visible = pd <= nb[y, x] * 1.004 + 1e-4
     out = np.zeros((n, n), np.float32)
     out[y[visible], x[visible]] = 1.0
@@ -317,7 +324,7 @@ def write_png(path, img) -> None:
     d = os.path.dirname(os.path.abspath(path))
     os.makedirs(d, exist_ok=True)
     tmp = path + ".tmp.png"
-    Image.fromarray(np.ascontiguousarray(a)).save(tmp, format="PNG")
+    Image.fromarray(np.ascontiguousarray(a)).save(tmp, format="PNG", compress_level=3)
     os.replace(tmp, path)
 
 
