@@ -398,12 +398,6 @@ def upsample(img, size) -> np.ndarray:
     return img[idx][:, idx]
 
 
-def grey(img) -> np.ndarray:
-    """(H, W) in [0, 1] to (H, W, 3) uint8."""
-    g = (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
-    return np.repeat(g[..., None], 3, 2)
-
-
 # -- meshes and runs ----------------------------------------------------------------
 
 def mesh_picture(vertices, faces, size=512, wireframe=False, turntable=0, mode="shaded", to_world=None,
