@@ -815,9 +815,10 @@ class Reconstruction:
         self.sdf_vals = signed_distance(v, f, self.sdf_pts).astype(np.float32)
 
     def snapshot(self, it):
-        """A small mask render of view 0 (for the evolution image) and the
+        """A small mask render of view 0 (kept in the checkpoint) and the
         inference mesh of the current parameters, in the reference's
-        coordinates, as ``snapshots/mesh_NNNNN.ply`` (for viewers)."""
+        coordinates, as ``snapshots/mesh_NNNNN.ply`` (for viewers and the
+        frames of ``evolution.png``)."""
         import trimesh
 
         m = R.render_mask(self.scene, 0, spp=4, seed=it).numpy()
