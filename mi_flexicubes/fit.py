@@ -89,6 +89,11 @@ from .recon.config import (DEPTH_LOSSES, OUTPUT_OPTIONS, SDF_LOSSES, ConfigError
 from .shape import PARAMS, EmptySurfaceError
 
 
+#: the columns of the loss history (``Reconstruction.loss_history()``,
+#: losses.csv, metrics.json's ``final_losses``)
+HISTORY_COLUMNS = ("iteration", "loss", "mask", "depth", "l_dev", "sign", "sdf")
+
+
 class RunError(ValueError):
     """A reconstruction that cannot start (bad reference, output folder in use...)."""
 
@@ -548,7 +553,7 @@ class Reconstruction:
         return os.path.join(self.out, "checkpoint.npz")
 
     def save_checkpoint(self, it):
-        arrays = {"iteration": np.int64(it), "history": np.asarray(self.history, np.float64).reshape(-1, 7),
+        arrays = {"iteration": np.int64(it), "history": np.asarray(self.history, np.float64).reshape(-1, len(HISTORY_COLUMNS)),
                   # x_reference = x_grid / frame_scale + frame_center
                   "frame_scale": np.float64(self.scale), "frame_center": np.asarray(self.center, np.float64)}
         for k in self.keys:
@@ -684,6 +689,11 @@ class Reconstruction:
         return total
 
     # ---- adaptive refinement
+    def loss_history(self) -> dict:
+        """The losses so far: column name (:data:`HISTORY_COLUMNS`) -> (iterations,) array."""
+        h = np.asarray(self.history, np.float64).reshape(-1, len(HISTORY_COLUMNS))
+        return {name: h[:, i] for i, name in enumerate(HISTORY_COLUMNS)}
+
     def _tracking(self, it):
         """Whether iteration ``it`` lies in the window before a refinement."""
         return any(0 <= r - it <= self.cfg.refine_window for r in self.cfg.refine_at)
@@ -884,9 +894,8 @@ class Reconstruction:
         self._write_renders(((v - self.center) * self.scale, f))
         iou = self._mask_iou()
         self._set_mesh(training=True)
-        report = {"iterations": self.cfg.iters, "history_columns": ["iteration", "loss", "mask", "depth",
-                                                                     "l_dev", "sign", "sdf"],
-                  "final_losses": self.history[-1] if self.history else None,
+        report = {"iterations": self.cfg.iters, "history_columns": list(HISTORY_COLUMNS),
+                  "final_losses": dict(zip(HISTORY_COLUMNS, self.history[-1])) if self.history else None,
                   "faces": int(len(f)), "vertices": int(len(v)), "config": as_dict(self.cfg)}
         if self.ref_mesh is not None:
             from .metrics import mesh_metrics

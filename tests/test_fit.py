@@ -28,8 +28,8 @@ def test_short_reconstruction_improves(tmp_path):
     ref_v, ref_f = rec.ref_mesh
     cd0 = mesh_metrics((v0 - rec.center) * rec.scale, f0, ref_v, ref_f, n_points=20000)["cd"]
     report = rec.run(progress=False)
-    hist = np.asarray(rec.history)
-    assert hist[-5:, 2].mean() < 0.7 * hist[:5, 2].mean()  # mask loss falls
+    mask = rec.loss_history()["mask"]
+    assert mask[-5:].mean() < 0.7 * mask[:5].mean()  # the mask loss falls
     v1, f1 = rec.final_mesh()
     cd1 = mesh_metrics((v1 - rec.center) * rec.scale, f1, ref_v, ref_f, n_points=20000)["cd"]
     assert cd1 < 0.8 * cd0
@@ -230,8 +230,8 @@ def test_open_mesh_works_for_images_but_not_the_sdf_loss(tmp_path):
 
 def test_sdf_loss_on_a_closed_mesh(tmp_path):
     report = fit(SPOT, str(tmp_path / "s"), small(iters=10, w_sdf=2000.0), progress=False)
-    hist = np.asarray(json.loads((tmp_path / "s" / "metrics.json").read_text())["final_losses"])
-    assert report["reference_closed"] is True and hist[6] > 0
+    last = json.loads((tmp_path / "s" / "metrics.json").read_text())["final_losses"]
+    assert report["reference_closed"] is True and last["sdf"] > 0
 
 
 def _trilinear_numpy(grid, values, P):
@@ -292,8 +292,8 @@ def test_mesh_sdf_loss_is_the_signed_distance_to_the_extracted_mesh(tmp_path):
     want = np.mean((pred - rec.sdf_vals[pick]) ** 2)
     assert abs(float(ls[0]) - want) < 1e-3 * want
     rec.run(progress=False)
-    hist = np.asarray(rec.history)
-    assert np.mean(hist[-5:, 6]) < 0.7 * np.mean(hist[:5, 6])
+    sdf = rec.loss_history()["sdf"]
+    assert np.mean(sdf[-5:]) < 0.7 * np.mean(sdf[:5])
 
 
 def test_cli_fit_reports_errors(tmp_path, capsys):
@@ -345,7 +345,7 @@ def test_depth_loss_forms(tmp_path, kind):
         diff = d[both] - ref[both]
         want.append(np.mean(diff ** 2) if kind == "l2" else np.sum(np.sqrt(diff ** 2 + 1e-8)) / d.size)
     rec.step(0)
-    assert rec.history[0][3] == pytest.approx(np.mean(want), rel=2e-3)
+    assert rec.loss_history()["depth"][0] == pytest.approx(np.mean(want), rel=2e-3)
     with pytest.raises(RunError, match="depth_loss"):
         Reconstruction(SPOT, str(tmp_path / "bad"), small(depth_loss="l1"))
     assert not (tmp_path / "bad").exists()
@@ -362,8 +362,7 @@ def test_cli_fit_sdf_loss_options(tmp_path):
     cfg = json.loads((out / "run.json").read_text())["run"]["config"]
     assert (cfg["w_sdf"], cfg["sdf_loss"], cfg["sdf_samples"], cfg["lr_decay"], cfg["depth_loss"]) == \
         (100.0, "mesh", 64, 5e-4, "l2")
-    hist = np.asarray(json.loads((out / "metrics.json").read_text())["final_losses"])
-    assert hist[6] > 0
+    assert json.loads((out / "metrics.json").read_text())["final_losses"]["sdf"] > 0
     out = tmp_path / "cli-scale"
     assert main(["fit", SPOT, "--res", "12", "--iters", "2", "--views", "2", "--image-size", "24", "--batch", "1",
                  "--w-sdf", "100", "--sdf-scale", "3", "--out", str(out)]) == 0
@@ -399,8 +398,8 @@ def test_adaptive_refinement_in_the_loop_and_resume(tmp_path):
     tree = rec.shape.octree
     assert tree is not None and tree.max_level == 1 and tree.n_leaves > n0
     assert dr_width(rec.params["object.sdf"]) == tree.n_vertices
-    hist = np.asarray(rec.history)
-    assert hist[-4:, 2].mean() < hist[:4, 2].mean()
+    mask = rec.loss_history()["mask"]
+    assert mask[-4:].mean() < mask[:4].mean()
     v, f = rec.final_mesh()
     assert is_closed_manifold(f)
     # interrupted after the refinement, resumed: the octree and the parameters
@@ -488,10 +487,10 @@ def test_refinement_with_the_sdf_loss_and_depth(tmp_path):
     cfg = small(iters=12, refine_at=(5,), refine_window=3, w_sdf=2000.0, sdf_loss="grid", snapshot_every=0)
     rec = Reconstruction(SPOT, str(tmp_path / "r"), cfg)
     rec.run(progress=False)
-    hist = np.asarray(rec.history)
+    h = rec.loss_history()
     assert rec.shape.octree is not None
-    after = hist[hist[:, 0] >= 5]
-    assert np.all(np.isfinite(after)) and np.all(after[:, 6] > 0) and np.all(after[:, 5] > 0)
+    after = h["iteration"] >= 5
+    assert np.all(np.isfinite(h["loss"][after])) and np.all(h["sdf"][after] > 0) and np.all(h["sign"][after] > 0)
     # the octree SDF loss matches a direct evaluation of the constrained field
     tree = rec.shape.octree
     pick = np.arange(50)
