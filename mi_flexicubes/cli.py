@@ -1,4 +1,4 @@
-"""Command line: ``mi-flexicubes demo | fit | extract | shapes``.
+"""Command line: ``mi-flexicubes demo | fit | extract | shapes | view``.
 
 * ``demo``: a short reconstruction of the bundled Spot mesh (32^3, 300
   iterations, 8 views of 64^2 by default), with its mesh, renders and metrics
@@ -8,7 +8,10 @@
 * ``extract``: sample a built-in SDF, extract the FlexiCubes mesh (on an
   adaptive octree with ``--levels``), write a PLY and print its statistics;
 * ``shapes``: ``extract`` for the torus, the sphere and (with QEF) the
-  rotated cube.
+  rotated cube;
+* ``view``: a mesh, a tet mesh or a run folder in the browser
+  (:mod:`mi_flexicubes.view`, the ``[view]`` extra), or ``--html`` a
+  self-contained static page.
 
 Exit status: 0 done; 2 bad usage or input (a one-line message naming the
 flag or file); 3 a result that is not usable (a fit that did not converge, an
@@ -210,6 +213,27 @@ def cmd_shapes(args):
     return 0 if ok else EXIT_FAILED
 
 
+def cmd_view(args):
+    from . import view
+
+    if not 0 <= args.port <= 65535:
+        raise UsageError(f"--port: expected a port number in 0..65535, got {args.port}")
+    try:
+        data = view.load(args.path)
+        for note in data.notes:
+            print(f"mi-flexicubes view: note: {note}", file=sys.stderr)
+        options = dict(mode=args.mode, reference=args.reference, cameras=not args.no_cameras, up=args.up)
+        if args.html:
+            st = view.write_html(data, args.html, evolution=not args.no_evolution, **options)
+            print(json.dumps({k: st[k] for k in ("kind", "vertices", "faces", "tets", "reference", "cameras")}
+                             | {"snapshots": len(st["snapshots"]), "html": args.html}, indent=2))
+            return 0
+        view.serve(data, host=args.host, port=args.port, open_browser=not args.no_browser, **options)
+    except view.ViewError as e:
+        raise UsageError(str(e)) from None
+    return 0
+
+
 def cmd_fit(args):
     from .recon.config import ConfigError, from_arguments
 
@@ -290,13 +314,37 @@ def build_parser() -> argparse.ArgumentParser:
     fp.add_argument("--resume", action="store_true", help="continue the run saved in --out (a finished run: "
                     "write its outputs again, with --tets and --drop-bubbles as given)")
     add_arguments(fp)
+
+    from .view import MODES, REFERENCE_PLACEMENTS, UP_DIRECTIONS  # numpy only: viser is imported when used
+
+    vp = sub.add_parser("view", formatter_class=fmt,
+                        help="show a mesh, a tet mesh or a run folder in the browser (the [view] extra)",
+                        description="Show PATH in the browser (orbit, zoom; modes, the reference, the cameras "
+                                    "and the snapshots from the panel) or write it as a self-contained static "
+                                    "page with --html. Needs viser: pip install 'mi-flexicubes[view]'.")
+    vp.add_argument("path", metavar="PATH", help="a mesh file (.ply, .obj, ...), a tet mesh (.msh) or a run "
+                    "folder of `fit` / `demo`")
+    vp.add_argument("--port", type=int, default=8080, help="the port to listen on (the next free one if taken)")
+    vp.add_argument("--host", default="127.0.0.1", help="the address to listen on (0.0.0.0: every interface, "
+                    "visible to the network)")
+    vp.add_argument("--html", metavar="FILE", default=None,
+                    help="write a self-contained static page (no external URLs) instead of serving")
+    vp.add_argument("--mode", choices=MODES, default="shaded", help="the initial display mode")
+    vp.add_argument("--reference", choices=REFERENCE_PLACEMENTS, default="beside",
+                    help="a run's reference mesh: next to the result, over it (translucent) or hidden")
+    vp.add_argument("--no-cameras", action="store_true", help="hide a run's input cameras")
+    vp.add_argument("--up", choices=UP_DIRECTIONS, default="+y", help="the axis that points up")
+    vp.add_argument("--no-evolution", action="store_true",
+                    help="--html: show the final mesh only, no playback of the snapshots")
+    vp.add_argument("--no-browser", action="store_true", help="do not open a browser; print the address only")
     return p
 
 
 def main(argv=None):
     p = build_parser()
     args = p.parse_args(argv)
-    commands = {"extract": cmd_extract, "shapes": cmd_shapes, "demo": cmd_demo, "fit": cmd_fit}
+    commands = {"extract": cmd_extract, "shapes": cmd_shapes, "demo": cmd_demo, "fit": cmd_fit,
+                "view": cmd_view}
     try:
         return commands[args.cmd](args)
     except UsageError as e:
