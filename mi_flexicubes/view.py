@@ -518,7 +518,10 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _gui(server, nodes, handles, data, state):
+def _gui(server, nodes, handles, data, state) -> dict:
+    """The live viewer's panel; its controls by name (mode, reference,
+    cameras, snapshot, play), which change ``state`` and the handles'
+    visibility."""
     gui = server.gui
     lock = threading.Lock()
 
@@ -527,6 +530,7 @@ def _gui(server, nodes, handles, data, state):
             _apply(nodes, handles, data, state)
 
     mode = gui.add_dropdown("Mode", MODES, initial_value=state["mode"])
+    controls = {"mode": mode}
 
     @mode.on_update
     def _(_):
@@ -534,7 +538,8 @@ def _gui(server, nodes, handles, data, state):
         update()
 
     if data.reference is not None:
-        ref = gui.add_dropdown("Reference", REFERENCE_PLACEMENTS, initial_value=state["reference"])
+        ref = controls["reference"] = gui.add_dropdown("Reference", REFERENCE_PLACEMENTS,
+                                                       initial_value=state["reference"])
 
         @ref.on_update
         def _(_):
@@ -542,7 +547,8 @@ def _gui(server, nodes, handles, data, state):
             update()
 
     if data.cameras:
-        cams = gui.add_checkbox(f"Cameras ({len(data.cameras)})", initial_value=state["cameras"])
+        cams = controls["cameras"] = gui.add_checkbox(f"Cameras ({len(data.cameras)})",
+                                                      initial_value=state["cameras"])
 
         @cams.on_update
         def _(_):
@@ -554,6 +560,7 @@ def _gui(server, nodes, handles, data, state):
         label = gui.add_text("Iteration", initial_value="final", disabled=True)
         slider = gui.add_slider("Snapshot", min=0, max=n, step=1, initial_value=n)
         play = gui.add_button("Play")
+        controls.update(snapshot=slider, play=play)
         playing = threading.Event()
 
         @slider.on_update
@@ -581,6 +588,8 @@ def _gui(server, nodes, handles, data, state):
             playing.set()
             play.label = "Pause"
             threading.Thread(target=run, daemon=True).start()
+
+    return controls
 
 
 def serve(data: ViewData, host="127.0.0.1", port=8080, mode="shaded", reference="beside", cameras=True,

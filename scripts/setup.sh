@@ -2,7 +2,7 @@
 # Set up mi_flexicubes in ./.venv on a fresh machine (Debian 12, Python >= 3.11).
 #
 #   bash scripts/setup.sh          # runtime dependencies
-#   bash scripts/setup.sh --test   # plus the test and benchmark dependencies
+#   bash scripts/setup.sh --test   # plus the test dependencies and the viewer's (viser)
 #
 # Dr.Jit's LLVM backend needs libLLVM >= 17 (14, 15 and 16 abort with
 # "LLVM ERROR: Cannot select ... fminimum"). When none is found this script
@@ -12,7 +12,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 extras=""
-if [ "${1:-}" = "--test" ]; then extras="[test]"; fi
+if [ "${1:-}" = "--test" ]; then extras="[test,view]"; fi  # tests/test_view.py needs the viewer
 
 say() { printf '[setup] %s\n' "$*"; }
 die() { printf '[setup] ERROR: %s\n' "$*" >&2; exit 1; }

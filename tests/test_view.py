@@ -109,6 +109,19 @@ def test_viser_scene(run_dir):
         assert set(handles) == {n.name for n in nodes}
         assert {name for name, h in handles.items() if h.visible} == _visible(nodes)
         assert sum(name.startswith("/cameras/") for name in handles) == 3
+        # the live panel switches what is visible
+        data = view.load(run_dir)
+        state = dict(mode="wireframe", reference="beside", cameras=True, snapshot=None)
+        controls = view._gui(server, nodes, handles, data, state)
+        shown = lambda: {name for name, h in handles.items() if h.visible}  # noqa: E731
+        controls["mode"].value = "normals"
+        controls["reference"].value = "overlay"
+        controls["cameras"].value = False
+        controls["snapshot"].value = 0
+        assert shown() == {"/snapshots/00000/normals", "/snapshots/00000/normal_lines",
+                           "/reference/overlay/surface"}
+        controls["snapshot"].value = 2  # the last position: the final mesh
+        assert "/mesh/normals" in shown() and not any(n.startswith("/snapshots/") for n in shown())
     finally:
         view._stop(server)
 
@@ -158,7 +171,7 @@ def _screenshot(browser, html, png, tmp_path):
         profile = tmp_path / f"profile-{png.stem}-{attempt}"
         cmd = [browser, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                "--disable-component-update", "--disable-sync", "--no-first-run", f"--user-data-dir={profile}",
-               f"--screenshot={png}", "--window-size=800,600", "--virtual-time-budget=8000",
+               f"--screenshot={png}", "--window-size=800,600", "--virtual-time-budget=4000",
                f"file://{html}"]
         try:
             subprocess.run(cmd, capture_output=True, timeout=150)
