@@ -28,14 +28,20 @@ IMPORT_TO_DIST = {"PIL": "pillow", "yaml": "pyyaml", "cv2": "opencv-python", "sk
 #: trimesh imports them to load OBJ files with UVs (pillow) and text files
 #: that are not UTF-8 (charset-normalizer)
 INDIRECT = ("pillow", "charset-normalizer")
+#: modules whose imports may come from an optional extra (imported only where
+#: used, with a message naming the extra when missing)
+EXTRA_MODULES = {"view.py": "view"}
 
 
 def _norm(name):
     return re.sub(r"[-_.]+", "-", name).lower()
 
 
-def _declared():
-    return {_norm(re.match(r"[A-Za-z0-9][A-Za-z0-9._-]*", d).group()) for d in PYPROJECT["project"]["dependencies"]}
+def _declared(extra=None):
+    deps = list(PYPROJECT["project"]["dependencies"])
+    if extra:
+        deps += PYPROJECT["project"]["optional-dependencies"][extra]
+    return {_norm(re.match(r"[A-Za-z0-9][A-Za-z0-9._-]*", d).group()) for d in deps}
 
 
 def _sources():
@@ -68,15 +74,28 @@ def _dists(name):
 
 
 def test_runtime_imports_are_declared():
-    declared = _declared()
     missing = {}  # import name -> first place
     for path in _sources():
+        extra = EXTRA_MODULES.get(os.path.relpath(path, PKG))
+        declared = _declared(extra)
         for name, line in _imports(path):
             if name in sys.stdlib_module_names or name == "mi_flexicubes":
                 continue
             if not _dists(name) & declared:
                 missing.setdefault(name, f"{os.path.relpath(path, ROOT)}:{line}")
     assert not missing, "not in [project.dependencies]: " + ", ".join(f"{n} ({p})" for n, p in missing.items())
+
+
+def test_extras_are_imported_lazily():
+    """An extra's imports sit inside functions: the module imports without it."""
+    for rel, extra in EXTRA_MODULES.items():
+        with open(os.path.join(PKG, rel), encoding="utf-8") as fh:
+            tree = ast.parse(fh.read())
+        extra_names = _declared(extra) - _declared()
+        top = [n for n in tree.body if isinstance(n, (ast.Import, ast.ImportFrom))]
+        names = {_norm((a.name if isinstance(n, ast.Import) else n.module or "").split(".")[0])
+                 for n in top for a in n.names}
+        assert not names & extra_names, f"{rel} imports {names & extra_names} at module level"
 
 
 def test_indirect_runtime_dependencies_are_declared():
