@@ -194,6 +194,18 @@ def _object_pixels(img):
     return mask
 
 
+def _edge_pixels(img):
+    """Pixels inside the object (4 pixels in from its silhouette) where the
+    brightness jumps by more than 30 to a neighbour."""
+    obj = _object_pixels(img)
+    inner = obj.copy()
+    for s in range(1, 5):
+        inner &= np.roll(obj, s, 0) & np.roll(obj, -s, 0) & np.roll(obj, s, 1) & np.roll(obj, -s, 1)
+    g = img.mean(-1)
+    grad = np.abs(np.diff(g, axis=0, prepend=g[:1])) + np.abs(np.diff(g, axis=1, prepend=g[:, :1]))
+    return int((inner & (grad > 30)).sum())
+
+
 def test_static_page_in_chromium(tmp_path, sphere, run_dir):
     pytest.importorskip("viser")
     browser = _chromium()
@@ -209,9 +221,10 @@ def test_static_page_in_chromium(tmp_path, sphere, run_dir):
     shaded, wire = pages["shaded"], pages["wireframe"]
     cover = _object_pixels(shaded).mean()
     assert 0.05 < cover < 0.8, f"the sphere covers {cover:.1%} of the frame"
-    # the wireframe adds dark edge pixels on the surface, the silhouette stays
-    dark = lambda img: (img.sum(-1) < 250) & _object_pixels(img)  # noqa: E731
-    assert dark(wire).sum() > dark(shaded).sum() + 500
+    # the wireframe adds edge pixels (sharp changes of brightness) inside the
+    # silhouette, which stays as it was
+    edges_shaded, edges_wire = _edge_pixels(shaded), _edge_pixels(wire)
+    assert edges_wire > max(2000, edges_shaded + 1000), (edges_shaded, edges_wire)
     assert abs(_object_pixels(wire).mean() - cover) < 0.2 * cover
     # a run: result, reference beside it and the cameras
     html = tmp_path / "run.html"
