@@ -224,7 +224,10 @@ def cmd_view(args):
             print(f"mi-flexicubes view: note: {note}", file=sys.stderr)
         options = dict(mode=args.mode, reference=args.reference, cameras=not args.no_cameras, up=args.up)
         if args.html:
-            st = view.write_html(data, args.html, evolution=not args.no_evolution, **options)
+            try:
+                st = view.write_html(data, args.html, evolution=not args.no_evolution, **options)
+            except OSError as e:
+                raise UsageError(f"--html: cannot write {args.html}: {e.strerror or e}") from None
             print(json.dumps({k: st[k] for k in ("kind", "vertices", "faces", "tets", "reference", "cameras")}
                              | {"snapshots": len(st["snapshots"]), "html": args.html}, indent=2))
             return 0

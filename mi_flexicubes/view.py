@@ -95,7 +95,8 @@ def _read_mesh(path: str, what: str) -> Surface:
     try:
         tm = trimesh.load(path, force="mesh", process=False)
     except Exception as e:  # trimesh raises many types for bad files
-        raise ViewError(f"{what}: cannot read mesh {path}: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+        why = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise ViewError(f"{what}: cannot read mesh {path}: {why}") from None
     if not isinstance(tm, trimesh.Trimesh) or len(tm.faces) == 0:
         raise ViewError(f"{what}: {path} holds no triangles")
     v = np.asarray(tm.vertices, np.float64)
