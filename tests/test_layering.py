@@ -17,7 +17,7 @@ LAYERS = [
     ("extraction", {"extract"}),
     ("tetrahedra", {"tetmesh"}),
     ("grid extractor", {"flexicubes"}),
-    ("octree and metrics", {"octree", "metrics"}),
+    ("octree, metrics, viewer", {"octree", "metrics", "view"}),
     ("Mitsuba shape", {"shape"}),
     ("reconstruction options, run folders, diagnostics", {"recon", "recon.config", "recon.rundir",
                                                          "recon.diagnostics"}),
