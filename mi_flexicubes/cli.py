@@ -5,8 +5,11 @@
   under ``--out``;
 * ``fit``: the full reconstruction (:mod:`mi_flexicubes.fit`); its flags are
   generated from :class:`~mi_flexicubes.recon.config.FitConfig`;
-* ``extract``: sample a built-in SDF, extract the FlexiCubes mesh (on an
-  adaptive octree with ``--levels``), write a PLY and print its statistics;
+* ``extract``: sample a built-in SDF (``--shape``), a mesh's signed distance
+  (``--mesh``, :mod:`mi_flexicubes.mesh_grid`), a user's SDF grid
+  (``--grid``) or a fit's last checkpoint (``--run``), extract the FlexiCubes
+  mesh (on an adaptive octree with ``--levels``, built-in shapes only), write
+  a PLY and print its statistics (exit status 3 when the surface is empty);
 * ``shapes``: ``extract`` for the torus, the sphere and (with QEF) the
   rotated cube.
 
@@ -109,6 +112,160 @@ def _write(mesh, path):
     os.replace(tmp, path)
 
 
+def _load_mesh_file(path, flag="--mesh"):
+    import numpy as np
+    import trimesh
+
+    if not os.path.isfile(path):
+        raise UsageError(f"{flag}: no such file: {path}")
+    try:
+        tm = trimesh.load(path, process=False, force="mesh")
+    except Exception as e:  # unreadable or unknown format
+        raise UsageError(f"{flag}: cannot read {path} as a mesh: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+    if not hasattr(tm, "faces") or len(tm.faces) == 0:
+        raise UsageError(f"{flag}: {path} holds no triangles")
+    return np.asarray(tm.vertices, np.float64), np.asarray(tm.faces, np.int64)
+
+
+def _extract_mesh(args):
+    import mi_flexicubes as mf
+    from mi_flexicubes import mesh_grid
+    from mi_flexicubes.grid import Grid, check_memory
+
+    v, f = _load_mesh_file(args.mesh)
+    try:
+        check_memory(Grid.create(args.res), training=False)
+    except (ValueError, MemoryError) as e:
+        raise UsageError(f"--res: {str(e).split(': ', 1)[-1]}") from None
+    try:
+        prepared = mesh_grid.prepare_mesh(v, f)
+        bbox = mesh_grid.fitted_bbox(prepared[0], args.res, args.margin)
+    except ValueError as e:
+        raise UsageError(f"--mesh: {args.mesh}: {str(e).split(': ', 1)[-1]}") from None
+    sdf, bbox, info = mesh_grid.grid_sdf(None, None, args.res, bbox=bbox, prepared=prepared)
+    info["sdf_seconds"] = info.pop("seconds")
+    fc = mf.FlexiCubes(args.res, bbox=bbox)
+    grad = mesh_grid.mesh_grad_func(prepared[0], prepared[1]) if args.qef else None
+    t = time.perf_counter()
+    mesh = fc.extract(sdf, grad_func=grad)
+    mesh.numpy()
+    return mesh, time.perf_counter() - t, info
+
+
+def _load_grid_file(path):
+    import numpy as np
+
+    if not os.path.isfile(path):
+        raise UsageError(f"--grid: no such file: {path}")
+    try:
+        data = np.load(path, allow_pickle=False)
+    except Exception as e:
+        raise UsageError(f"--grid: cannot read {path} as .npy/.npz: {e}") from None
+    if isinstance(data, np.lib.npyio.NpzFile):
+        keys = list(data.keys())
+        if not keys:
+            raise UsageError(f"--grid: {path} holds no arrays")
+        key = "sdf" if "sdf" in keys else keys[0]
+        arr = data[key]
+    else:
+        arr = data
+    arr = np.asarray(arr)
+    if arr.dtype.kind not in "fiu":
+        raise UsageError(f"--grid: {path}: expected numbers, got dtype {arr.dtype}")
+    arr = arr.astype(np.float32)
+    if arr.ndim == 1:
+        n = int(round(len(arr) ** (1 / 3)))
+        if n ** 3 != len(arr) or n < 2:
+            raise UsageError(f"--grid: {path}: a flat array needs n^3 values (n >= 2), got {len(arr)}; "
+                             "or save it with shape (nx, ny, nz)")
+        arr = arr.reshape(n, n, n).transpose(2, 1, 0)  # x fastest -> [x, y, z]
+    if arr.ndim != 3 or min(arr.shape) < 2:
+        raise UsageError(f"--grid: {path}: expected shape (nx, ny, nz) with every n >= 2, or n^3 values, "
+                         f"got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise UsageError(f"--grid: {path}: {int(np.sum(~np.isfinite(arr)))} values are NaN or Inf")
+    return arr
+
+
+def _extract_grid(args):
+    import numpy as np
+
+    import mi_flexicubes as mf
+
+    arr = _load_grid_file(args.grid)
+    b = args.bbox if args.bbox is not None else [-1, -1, -1, 1, 1, 1]
+    lo, hi = np.asarray(b[:3], float), np.asarray(b[3:], float)
+    if not np.all(np.isfinite(b)) or not np.all(hi > lo):
+        raise UsageError(f"--bbox: expected XMIN YMIN ZMIN XMAX YMAX ZMAX with max > min, got {b}")
+    res = tuple(int(s) - 1 for s in arr.shape)
+    try:
+        fc = mf.FlexiCubes(res, bbox=(tuple(lo), tuple(hi)))
+    except ValueError as e:
+        raise UsageError(f"--grid: {str(e)}") from None
+    t = time.perf_counter()
+    mesh = fc.extract(arr)
+    mesh.numpy()
+    return mesh, time.perf_counter() - t, dict(grid=list(arr.shape), bbox=[list(lo), list(hi)])
+
+
+def _extract_run(args):
+    import numpy as np
+
+    import mi_flexicubes as mf
+
+    path = args.run if args.run.endswith(".npz") else os.path.join(args.run, "checkpoint.npz")
+    if not os.path.isfile(path):
+        raise UsageError(f"--run: no checkpoint.npz in {args.run}")
+    try:
+        ck = dict(np.load(path, allow_pickle=False))
+    except Exception as e:
+        raise UsageError(f"--run: cannot read {path}: {e}") from None
+    if "octree_levels" in ck:
+        raise UsageError(f"--run: {path} is an adaptive-octree checkpoint (refine_at); re-extraction supports "
+                         "uniform grids only: use that run's mesh.ply")
+    need = ("p_sdf", "frame_scale", "frame_center")
+    missing = [k for k in need if k not in ck]
+    if missing:
+        raise UsageError(f"--run: {path} is not a fit checkpoint (missing {', '.join(missing)})")
+    n = int(round(len(ck["p_sdf"]) ** (1 / 3)))
+    if n ** 3 != len(ck["p_sdf"]) or n < 2:
+        raise UsageError(f"--run: {path}: {len(ck['p_sdf'])} SDF values are not a cubic grid's")
+    fc = mf.FlexiCubes(n - 1)
+    kw = {k: mf_float(ck[f"p_{k}"]) for k in ("alpha", "beta", "gamma", "deform") if f"p_{k}" in ck}
+    t = time.perf_counter()
+    try:
+        mesh = fc.extract(mf_float(ck["p_sdf"]), **kw)
+    except ValueError as e:
+        raise UsageError(f"--run: {path}: {e}") from None
+    v, f = mesh.numpy()
+    scale, center = float(ck["frame_scale"]), np.asarray(ck["frame_center"], np.float64)
+    mesh = _Mapped(mesh, v / scale + center, f)
+    return mesh, time.perf_counter() - t, dict(checkpoint=path, iteration=int(ck.get("iteration", -1)) + 1,
+                                               res=n - 1, frame_scale=scale, frame_center=center.tolist())
+
+
+def mf_float(a):
+    import mitsuba as mi
+    import numpy as np
+
+    return mi.Float(np.ascontiguousarray(np.asarray(a, np.float32).ravel()))
+
+
+class _Mapped:
+    """An extracted mesh with its vertices mapped to another frame (the
+    attributes :func:`_stats` and :func:`_write` read)."""
+
+    def __init__(self, mesh, v, f):
+        self._m, self.v, self.f = mesh, v, f
+        self.num_vertices, self.num_faces = len(v), len(f)
+        self.num_dual_vertices, self.l_dev, self.is_empty = mesh.num_dual_vertices, mesh.l_dev, mesh.is_empty
+
+    def to_trimesh(self):
+        import trimesh
+
+        return trimesh.Trimesh(vertices=self.v, faces=self.f, process=False)
+
+
 def cmd_extract(args):
     if args.res < 1:
         raise UsageError(f"--res: expected an integer >= 1, got {args.res}")
@@ -116,15 +273,46 @@ def cmd_extract(args):
         raise UsageError(f"--levels: expected an integer >= 0, got {args.levels}")
     if not args.tol > 0:
         raise UsageError(f"--tol: expected a number > 0, got {args.tol}")
+    sources = [k for k in ("shape", "mesh", "grid", "run") if getattr(args, k) is not None]
+    if len(sources) > 1:
+        raise UsageError(f"--{sources[1]}: give one of --shape, --mesh, --grid, --run (also got --{sources[0]})")
+    source = sources[0] if sources else "shape"
+    if args.bbox is not None and source != "grid":
+        raise UsageError("--bbox: only with --grid (a mesh's box is fitted around it, a run's is its own)")
+    if args.levels and source != "shape":
+        raise UsageError(f"--levels: only with --shape (not --{source})")
+    if args.qef and source in ("grid", "run"):
+        raise UsageError(f"--qef: needs gradients: with --shape or --mesh, not --{source}")
+    if source == "mesh" and args.margin < 0:
+        raise UsageError(f"--margin: expected an integer >= 0, got {args.margin}")
     _select_variant(args)
-    mesh, el = _extract(args.shape, args.res, args.qef, args.levels, args.tol)
+    extra = {}
+    if source == "mesh":
+        mesh, el, extra = _extract_mesh(args)
+        what = f"{args.mesh}'s signed distance"
+    elif source == "grid":
+        mesh, el, extra = _extract_grid(args)
+        what = f"the SDF in {args.grid}"
+    elif source == "run":
+        mesh, el, extra = _extract_run(args)
+        what = f"the checkpoint of {args.run}"
+    else:
+        shape = args.shape or "sphere"
+        mesh, el = _extract(shape, args.res, args.qef, args.levels, args.tol)
+        what = f"the {shape}"
     if mesh.is_empty:
-        print(f"mi-flexicubes extract: the {args.shape} has no surface on a {args.res}^3 grid (no cube "
-              f"crosses it); nothing written: use a finer --res", file=sys.stderr)
+        grid = f"a {args.res}^3 grid" if source in ("shape", "mesh") else "its grid"
+        print(f"mi-flexicubes extract: EMPTY: {what} has no surface on {grid} (no cube has a sign change); "
+              f"nothing written" + (": use a finer --res" if source in ("shape", "mesh") else ""),
+              file=sys.stderr)
         return EXIT_FAILED
     _write(mesh, args.out)
     st = _stats(mesh, el)
     st["out"] = args.out
+    if source == "mesh":
+        st["input"] = extra.pop("mesh")
+        st["repaired"] = st["input"].pop("repaired")
+    st.update(extra)
     print(json.dumps(st, indent=2))
     return 0
 
@@ -255,12 +443,29 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND", parser_class=_Parser)
 
     e = sub.add_parser("extract", parents=[common], formatter_class=fmt,
-                       help="extract a built-in SDF and write a PLY",
-                       description="Sample a built-in SDF on a grid, extract its FlexiCubes mesh, write a PLY "
-                                   "and print its statistics.")
-    e.add_argument("--shape", default="sphere", choices=["sphere", "torus", "cube"], help="the built-in SDF")
-    e.add_argument("--res", type=int, default=64, help="grid resolution: cubes per axis")
-    e.add_argument("--qef", action="store_true", help="QEF placement with the analytic gradient")
+                       help="extract a built-in SDF, a mesh, an SDF grid or a fit's checkpoint and write a PLY",
+                       description="Sample a built-in SDF (--shape), a triangle mesh's signed distance (--mesh: "
+                                   "sign by generalised winding numbers, robust to holes, flipped faces and "
+                                   "self-intersections; the output is closed), a user's SDF grid (--grid) or "
+                                   "re-extract a fit's last checkpoint (--run); extract its FlexiCubes mesh, "
+                                   "write a PLY and print its statistics as JSON. Exit status 3 when the "
+                                   "surface is empty (nothing written).")
+    e.add_argument("--shape", default=None, choices=["sphere", "torus", "cube"],
+                   help="the built-in SDF (default sphere, when no --mesh, --grid or --run)")
+    e.add_argument("--mesh", default=None, metavar="IN", help="a triangle mesh file (.obj, .ply, .stl, ...)")
+    e.add_argument("--grid", default=None, metavar="FILE",
+                   help="SDF samples: .npy or .npz (key 'sdf' or its first array), shape (nx, ny, nz) indexed "
+                        "[x, y, z] (numpy indexing='ij'), or n^3 values x fastest; negative inside")
+    e.add_argument("--bbox", type=float, nargs=6, default=None, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+                   help="the box --grid's samples span (default -1 -1 -1 1 1 1)")
+    e.add_argument("--run", default=None, metavar="DIR",
+                   help="a fit's output folder: re-extract its checkpoint.npz, mapped to the reference's "
+                        "coordinates (uniform grids only)")
+    e.add_argument("--res", type=int, default=64, help="grid resolution: cubes per axis (--shape, --mesh)")
+    e.add_argument("--margin", type=int, default=2, help="--mesh: empty cells between the mesh and the box")
+    e.add_argument("--qef", action="store_true",
+                   help="QEF placement with exact gradients (analytic for --shape, closest-point normals for "
+                        "--mesh), to keep sharp features")
     e.add_argument("--levels", type=int, default=0,
                    help="refine an adaptive octree this many levels where the grid misses the SDF")
     e.add_argument("--tol", type=float, default=0.05, help="refinement tolerance, a fraction of a cell")
