@@ -120,10 +120,17 @@ def prepare_mesh(vertices, faces, self_intersections: bool = True):
     return v, f2, rep
 
 
-def fitted_bbox(vertices, res: int, margin: int = 2):
+#: the fitted box's offset from centred, in cells (see :func:`fitted_bbox`)
+JITTER = (0.1234, 0.2345, 0.3456)
+
+
+def fitted_bbox(vertices, res: int, margin: int = 2, jitter=JITTER):
     """``((lo), (hi))``: the cube of ``res`` cells around the mesh with
     ``margin`` empty cells along its longest axis (fewer when ``res`` is too
-    small for them)."""
+    small for them), moved off-centre by ``jitter`` cells: planes of CAD
+    meshes at round coordinates would otherwise often pass exactly through
+    grid vertices, where several dual vertices of FlexiCubes coincide (a
+    closed mesh, but pinched once equal positions are merged)."""
     v = np.asarray(vertices, np.float64)
     lo, hi = v.min(axis=0), v.max(axis=0)
     length = float(np.max(hi - lo))
@@ -131,7 +138,7 @@ def fitted_bbox(vertices, res: int, margin: int = 2):
         raise ValueError("mesh: its bounding box has zero size")
     m = max(0, min(int(margin), (int(res) - 1) // 2))
     h = length / (int(res) - 2 * m)
-    c = (lo + hi) / 2
+    c = (lo + hi) / 2 + h * np.asarray(jitter, np.float64) * (m > 0)
     half = h * res / 2
     return tuple(float(x) for x in c - half), tuple(float(x) for x in c + half)
 
