@@ -33,13 +33,16 @@ only where needed. Two adjacent grid vertices both farther than ``h/2`` from
 the mesh are joined by a segment that the two balls of radius ``d`` cover,
 so no surface crosses it and they have the same sign: the vertices with
 ``d > h/2`` are split into 6-connected components (``scipy.ndimage.label``)
-and each component's sign is the majority of ``w`` at up to
-``samples`` of its vertices (a component that touches the box is outside).
-The vertices with ``d <= h/2`` (a band about one cell thick around the
-surface) get ``w`` each. A hole wider than about a cell can join an inside
-and an outside region into one component: its samples then disagree, and
-every vertex of such a component gets its own ``w`` (counted in
-``leaky_components``).
+and each component's sign is that of ``w`` at up to ``samples`` (64) of
+its vertices (a component that touches the box is outside). The vertices
+with ``d <= h/2`` (a band about one cell thick around the surface) get ``w``
+each. A hole wider than about a cell can join an inside and an outside
+region into one component: its samples then disagree (counted in
+``leaky_components``), and its vertices within ``k sqrt(3)/2`` cells of the
+surface get their own ``w``, the others the sign of ``w`` at the nearest
+vertex of a lattice ``k`` = :data:`COARSE` (4) times coarser, which lies
+closer than the surface. (A leak whose region none of the samples hits
+goes unnoticed.)
 
 **Gradients for QEF placement.** :func:`mesh_grad_func`: at a query ``p``
 with closest point ``x``, ``n = s (p - x) / |p - x|`` with ``s = -1`` where
@@ -58,6 +61,8 @@ import numpy as np
 
 #: points per winding-number kernel
 WINDING_CHUNK = 1 << 20
+#: coarsening of the lattice that signs the far vertices of leaky components
+COARSE = 4
 
 
 def _merge(vertices, faces):
@@ -239,7 +244,7 @@ def band_distance(vertices, faces, points, h: float, band: float | None = 1.5, s
     return d, len(sel)
 
 
-def grid_sdf(vertices, faces, res: int, bbox=None, margin: int = 2, samples: int = 32, band: float | None = 1.5,
+def grid_sdf(vertices, faces, res: int, bbox=None, margin: int = 2, samples: int = 64, band: float | None = 1.5,
              prepared=None):
     """The signed distance of the mesh (negative inside) at the vertices of a
     ``res^3`` grid.
@@ -306,13 +311,23 @@ def grid_sdf(vertices, faces, res: int, bbox=None, margin: int = 2, samples: int
         for sl in (labels[0], labels[-1], labels[:, 0], labels[:, -1], labels[:, :, 0], labels[:, :, -1]):
             border[np.unique(sl)] = True
         border = border[1:]
-        bad = ~border & (share > 0.1) & (share < 0.9)
+        bad = (share > 0) & (share < 1)  # inside and outside samples: joined through a hole
         leaky = int(np.sum(bad))
         comp_in &= ~border
         inside[idx] = comp_in[lab[idx] - 1]
         if leaky:
+            # exact w within k sqrt(3)/2 cells of the surface, beyond it the
+            # sign of the nearest vertex of a lattice k times coarser
+            k = COARSE
             sel = idx[bad[lab[idx] - 1]]
-            inside[sel] = np.abs(winding_numbers(v, f, pts[sel], tris)) > 0.5
+            close = d[sel] <= k * 0.8661 * h
+            inside[sel[close]] = np.abs(winding_numbers(v, f, pts[sel[close]], tris)) > 0.5
+            rest = sel[~close]
+            ci = np.rint(np.stack([rest % n, (rest // n) % n, rest // (n * n)], 1) / k).astype(np.int64) * k
+            ci = np.minimum(ci, (n - 1) // k * k)
+            key = ci[:, 0] + n * (ci[:, 1] + n * ci[:, 2])
+            uk, inv = np.unique(key, return_inverse=True)
+            inside[rest] = (np.abs(winding_numbers(v, f, pts[uk], tris)) > 0.5)[inv.ravel()]
     # the box's own vertices are outside: the surface never reaches the box
     on_box = np.zeros((n, n, n), bool)
     on_box[[0, -1]] = on_box[:, [0, -1]] = on_box[:, :, [0, -1]] = True

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 import trimesh
+from helpers import brute_force_sq_distances
 
 import mi_flexicubes as mf
 from mi_flexicubes import mesh_grid, resources
@@ -33,11 +34,11 @@ def test_closed_mesh_extracts_close_to_itself():
     assert m["cd"] < 3e-5 and m["f1"] > 0.4 and m["boundary_edges"] == 0
     # exact distance at the vertices near the surface (brute force over every triangle)
     n = 41
-    near = np.flatnonzero(np.abs(sdf) < 1.5 * info["cell"])[:200]
+    near = np.flatnonzero(np.abs(sdf) < 1.5 * info["cell"])[::50][:100]
     ax = [np.linspace(bbox[0][k], bbox[1][k], n) for k in range(3)]
     i, j, k = near % n, (near // n) % n, near // (n * n)
     p = np.stack([ax[0][i], ax[1][j], ax[2][k]], 1)
-    d = trimesh.proximity.closest_point(ref, p)[1]
+    d = np.sqrt(brute_force_sq_distances(ref.vertices, ref.faces, p).min(axis=1))
     assert np.allclose(np.abs(sdf[near]), d, atol=1e-5)
 
 
