@@ -310,6 +310,12 @@ def cmd_extract(args):
     st = _stats(mesh, el)
     st["out"] = args.out
     if source == "mesh":
+        from .metrics import manifold_defects
+
+        # FlexiCubes' own vertex indices: closed even where QEF puts two dual
+        # vertices at one position (a pinch once equal positions are merged)
+        dv = manifold_defects(*mesh.numpy(), merge=False)
+        st["closed_unmerged"] = dv["boundary_edges"] == 0 and dv["non_manifold_edges"] == 0
         st["input"] = extra.pop("mesh")
         st["repaired"] = st["input"].pop("repaired")
     st.update(extra)

@@ -59,7 +59,7 @@ def test_hole_and_flipped_faces_give_a_closed_inside(tmp_path, capsys):
         mesh.export(src)
         rc, st, err = _run(["extract", "--mesh", str(src), "--res", "24", "--out", str(out)], capsys)
         assert rc == 0, err
-        assert st["watertight"] and st["winding_consistent"], name
+        assert st["watertight"] and st["closed_unmerged"] and st["winding_consistent"], name
         assert any(word in r for r in st["repaired"]), st["repaired"]
         tm = _closed(out)
         assert tm.is_watertight and abs(tm.volume - vol) < 0.08 * vol, (name, tm.volume)
@@ -92,7 +92,7 @@ def test_qef_keeps_box_corners_sharper(tmp_path, capsys):
         out = tmp_path / f"box_{qef}.ply"
         rc, st, err = _run(["extract", "--mesh", str(src), "--res", "16", "--out", str(out)]
                            + (["--qef"] if qef else []), capsys)
-        assert rc == 0 and st["watertight"], err
+        assert rc == 0 and st["closed_unmerged"], err
         errs[qef] = _corner_error(out, corners)
     assert errs[True] < 0.5 * errs[False], errs
 
