@@ -162,3 +162,10 @@ def test_run_checkpoint_maps_back_onto_mesh_ply(tmp_path, capsys):
 def test_usage_errors_name_the_flag(argv, flag, capsys):
     rc, _, err = _run(["extract", *argv], capsys)
     assert rc == 2 and err.startswith(f"mi-flexicubes extract: {flag}") and err.count("\n") == 1
+
+
+def test_run_refuses_octree_checkpoints(tmp_path, capsys):
+    np.savez(tmp_path / "checkpoint.npz", p_sdf=np.zeros(27, np.float32), octree_levels=np.zeros(1),
+             octree_coords=np.zeros((1, 3)), frame_scale=1.0, frame_center=np.zeros(3))
+    rc, _, err = _run(["extract", "--run", str(tmp_path)], capsys)
+    assert rc == 2 and "octree" in err and err.count("\n") == 1
