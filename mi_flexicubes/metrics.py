@@ -120,7 +120,7 @@ def triangle_min_angles(v, f):
     return out
 
 
-def _merge_by_position(v, f):
+def merge_by_position(v, f):
     """Vertices merged by position (9 decimals); degenerate faces dropped."""
     v = np.asarray(v, np.float64)
     f = np.asarray(f, np.int64)
@@ -137,7 +137,7 @@ def manifold_defects(v, f, merge: bool = True) -> dict:
     from scipy.sparse.csgraph import connected_components
 
     if merge:
-        v, f = _merge_by_position(v, f)
+        v, f = merge_by_position(v, f)
     f = np.asarray(f, np.int64)
     nf = len(f)
     if nf == 0:
@@ -180,7 +180,7 @@ def count_components(v, f, merge: bool = True) -> int:
     from scipy.sparse.csgraph import connected_components
 
     if merge:
-        v, f = _merge_by_position(v, f)
+        v, f = merge_by_position(v, f)
     f = np.asarray(f, np.int64)
     if len(f) == 0:
         return 0
@@ -201,7 +201,7 @@ def self_intersections(v, f):
     from .render import mesh_shape
 
     require_ad_variant("self_intersections")  # ray casting needs a JIT variant: the caller's choice
-    v, f = _merge_by_position(v, f)
+    v, f = merge_by_position(v, f)
     if len(f) == 0:
         return np.zeros((0, 2, 3)), np.zeros((0, 3, 3))
     e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
@@ -252,7 +252,7 @@ def mesh_metrics(v, f, v_ref, f_ref, n_points: int = 100_000, tau: float = 0.003
     cos = np.abs(np.einsum("ij,ij->i", na, nb[ja]))
     out["in_gt_5deg_pct"] = float(100 * np.mean(cos < np.cos(np.radians(5.0))))
     out["sa_lt_10deg_pct"] = float(100 * np.mean(triangle_min_angles(v, f) < 10.0))
-    merged = _merge_by_position(v, f)
+    merged = merge_by_position(v, f)
     out.update(manifold_defects(*merged, merge=False))
     out.update(faces=int(len(f)), components=count_components(*merged, merge=False),
                components_reference=count_components(v_ref, f_ref),

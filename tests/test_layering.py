@@ -17,7 +17,7 @@ LAYERS = [
     ("extraction", {"extract"}),
     ("tetrahedra", {"tetmesh"}),
     ("grid extractor", {"flexicubes"}),
-    ("octree, metrics, viewer", {"octree", "metrics", "view"}),
+    ("octree, metrics, viewer, mesh grids", {"octree", "metrics", "view", "mesh_grid"}),
     ("Mitsuba shape", {"shape"}),
     ("reconstruction options, run folders, diagnostics", {"recon", "recon.config", "recon.rundir",
                                                          "recon.diagnostics"}),
