@@ -119,18 +119,12 @@ def _write(mesh, path):
 
 
 def _load_mesh_file(path, flag="--mesh"):
-    import numpy as np
-    import trimesh
+    from .mesh import read_mesh
 
-    if not os.path.isfile(path):
-        raise UsageError(f"{flag}: no such file: {path}")
     try:
-        tm = trimesh.load(path, process=False, force="mesh")
-    except Exception as e:  # unreadable or unknown format
-        raise UsageError(f"{flag}: cannot read {path} as a mesh: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
-    if not hasattr(tm, "faces") or len(tm.faces) == 0:
-        raise UsageError(f"{flag}: {path} holds no triangles")
-    return np.asarray(tm.vertices, np.float64), np.asarray(tm.faces, np.int64)
+        return read_mesh(path, flag)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
 
 
 def _extract_mesh(args):

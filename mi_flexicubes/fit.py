@@ -81,6 +81,7 @@ from . import render as R
 from .closest_point import point_mesh_distance
 from .extract import vertex_coords
 from .grid import Grid, check_memory
+from .mesh import read_mesh
 from .mesh_sdf import inside_scene, is_closed, signed_distance
 from .recon.rundir import (adam_moments, atomic_json, atomic_savez, checkpoint_iterations, file_digest,
                            set_adam_moments)
@@ -121,21 +122,14 @@ def _run_difference(old, new) -> str:
 def load_reference_mesh(path: str):
     """``(vertices, faces, scale, center)``: the mesh normalised to a longest
     side of 1.8 centred at the origin (``x_norm = (x - center) * scale``)."""
-    import trimesh
-
-    if not os.path.isfile(path):
-        raise RunError(f"reference: no such file {path}")
     try:
-        tm = trimesh.load(path, force="mesh", process=False)
-    except Exception as e:  # trimesh raises many types for bad files
-        raise RunError(f"reference: cannot read mesh {path}: {e}") from None
-    if not isinstance(tm, trimesh.Trimesh) or len(tm.faces) == 0:
-        raise RunError(f"reference: {path} holds no triangles")
-    tm.merge_vertices()
-    lo, hi = tm.vertices.min(0), tm.vertices.max(0)
+        v, f = read_mesh(path, "reference", merge=True)
+    except ValueError as e:
+        raise RunError(str(e)) from None
+    lo, hi = v.min(0), v.max(0)
     center = (lo + hi) / 2
     scale = 1.8 / float(np.max(hi - lo))
-    return (tm.vertices - center) * scale, np.asarray(tm.faces), scale, center
+    return (v - center) * scale, f, scale, center
 
 
 def load_image_folder(path: str, size: int | None = None):

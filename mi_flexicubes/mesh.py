@@ -62,3 +62,30 @@ class FlexiCubesMesh:
     def write_ply(self, path) -> None:
         """Write the mesh as a binary PLY file."""
         self.to_trimesh().export(str(path))
+
+
+def read_mesh(path, what: str = "mesh", merge: bool = False):
+    """``(vertices (V, 3) float64, faces (F, 3) int64)`` of a triangle mesh
+    file (any format trimesh reads), with ``merge`` its vertices merged by
+    position. ``ValueError`` starting with ``what`` (the argument's name) for a
+    missing or unreadable file, one without triangles, or NaN/Inf coordinates."""
+    import os
+
+    import trimesh
+
+    path = str(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"{what}: no such file {path}")
+    try:
+        tm = trimesh.load(path, force="mesh", process=False)
+    except Exception as e:  # trimesh raises many types for bad files
+        why = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise ValueError(f"{what}: cannot read mesh {path}: {why}") from None
+    if not isinstance(tm, trimesh.Trimesh) or len(tm.faces) == 0:
+        raise ValueError(f"{what}: {path} holds no triangles")
+    if not np.all(np.isfinite(tm.vertices)):
+        raise ValueError(f"{what}: {path} has NaN or Inf vertex coordinates")
+    if merge:
+        tm.merge_vertices()
+    return np.asarray(tm.vertices, np.float64), np.asarray(tm.faces, np.int64)
+

@@ -428,17 +428,10 @@ def _columns(n, most=4):
 
 def load_mesh(path):
     """``(vertices, faces)`` of a mesh file (numpy), ``ValueError`` naming it when unreadable."""
-    import trimesh
+    from .mesh import read_mesh
 
-    if not os.path.isfile(path):
-        raise ValueError(f"no such file {path}")
-    try:
-        tm = trimesh.load(path, force="mesh", process=False)
-    except Exception as e:  # trimesh raises many kinds
-        raise ValueError(f"cannot read mesh {path}: {e}") from None
-    if not isinstance(tm, trimesh.Trimesh) or len(tm.faces) == 0:
-        raise ValueError(f"{path} holds no triangles")
-    return np.asarray(tm.vertices, np.float64), np.asarray(tm.faces, np.int64)
+    v, f = read_mesh(path, "path")
+    return v, f
 
 
 def run_frame(run_dir):

@@ -328,18 +328,11 @@ def initial_sdf(fc: FlexiCubes, init: str) -> np.ndarray:
         if not np.all(np.isfinite(out)):
             raise ValueError(f"init: {init} holds NaN or Inf")
         return out
-    import trimesh
-
+    from .mesh import read_mesh
     from .mesh_sdf import signed_distance
 
-    try:
-        tm = trimesh.load(init, force="mesh", process=False)
-    except Exception as e:  # trimesh raises many types
-        raise ValueError(f"init: cannot read mesh {init}: {e}") from None
-    if not isinstance(tm, trimesh.Trimesh) or len(tm.faces) == 0:
-        raise ValueError(f"init: {init} holds no triangles")
-    tm.merge_vertices()
-    return signed_distance(tm.vertices, tm.faces, p).astype(np.float32)
+    v, f = read_mesh(init, "init", merge=True)
+    return signed_distance(v, f, p).astype(np.float32)
 
 
 def _check_has_surface(sdf: np.ndarray, res, init: str) -> None:

@@ -90,19 +90,12 @@ class ViewData:
 
 
 def _read_mesh(path: str, what: str) -> Surface:
-    import trimesh
+    from .mesh import read_mesh
 
     try:
-        tm = trimesh.load(path, force="mesh", process=False)
-    except Exception as e:  # trimesh raises many types for bad files
-        why = str(e).splitlines()[0] if str(e) else type(e).__name__
-        raise ViewError(f"{what}: cannot read mesh {path}: {why}") from None
-    if not isinstance(tm, trimesh.Trimesh) or len(tm.faces) == 0:
-        raise ViewError(f"{what}: {path} holds no triangles")
-    v = np.asarray(tm.vertices, np.float64)
-    if not np.all(np.isfinite(v)):
-        raise ViewError(f"{what}: {path} has NaN or Inf vertex coordinates")
-    return Surface(v, np.asarray(tm.faces, np.int64))
+        return Surface(*read_mesh(path, what))
+    except ValueError as e:
+        raise ViewError(str(e)) from None
 
 
 def tet_boundary(vertices, tets) -> np.ndarray:

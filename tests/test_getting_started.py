@@ -51,6 +51,12 @@ def test_the_commands_run(tmp_path):
     env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
     ran = 0
     for line in _commands():
+        if line.startswith(".venv/bin/python -c "):
+            os.makedirs(tmp_path / "out", exist_ok=True)
+            r = subprocess.run([sys.executable, "-c", shlex.split(line)[2]], cwd=tmp_path, env=env,
+                               capture_output=True, text=True, timeout=300)
+            assert r.returncode == 0, (line, r.stderr[-2000:])
+            continue
         if not line.startswith(".venv/bin/mi-flexicubes"):
             continue  # the install steps: this environment is installed
         argv = _smaller(shlex.split(line)[1:])
@@ -69,5 +75,5 @@ def test_the_commands_run(tmp_path):
     assert ran >= 4
     out = tmp_path / "out"
     for name in ("demo/mesh.ply", "demo/evolution.png", "demo/losses.png", "demo/renders/view_000.png",
-                 "demo/turntable.png", "mine/mesh.ply", "spot_fc.ply"):
+                 "demo/turntable.png", "mine/mesh.ply", "spot_fc.ply", "ellipsoid.ply"):
         assert (out / name).is_file(), name
