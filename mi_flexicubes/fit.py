@@ -65,13 +65,9 @@ meshes shaded with their wireframe), ``losses.png``, ``losses.csv``,
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-import signal
 import sys
-import threading
-import time
 
 import drjit as dr
 import mitsuba as mi
@@ -79,24 +75,22 @@ import numpy as np
 
 from . import render as R
 from .closest_point import point_mesh_distance
-from .extract import vertex_coords
 from .grid import Grid, check_memory
-from .mesh import read_mesh
 from .mesh_sdf import inside_scene, is_closed, signed_distance
+from .recon.losses import sign_regularizer, trilinear  # noqa: F401  (also reachable as fit.*)
+from .recon.progress import Progress, deferred_interrupts, poll_interrupt
+from .recon.references import (check_views, load_image_folder, load_reference_mesh,  # noqa: F401
+                               render_references, rigid_transform_problem)
 from .recon.rundir import (adam_moments, atomic_json, atomic_savez, checkpoint_iterations, file_digest,
                            set_adam_moments)
 from .recon.config import (DEPTH_LOSSES, OUTPUT_OPTIONS, SDF_LOSSES, ConfigError, FitConfig,  # noqa: F401
-                            as_dict, validate)  # DEPTH_LOSSES, SDF_LOSSES: also reachable as fit.*
+                            RunError, as_dict, validate)  # DEPTH_LOSSES, SDF_LOSSES: also reachable as fit.*
 from .shape import PARAMS, EmptySurfaceError
 
 
 #: the columns of the loss history (``Reconstruction.loss_history()``,
 #: losses.csv, metrics.json's ``final_losses``)
 HISTORY_COLUMNS = ("iteration", "loss", "mask", "depth", "l_dev", "sign", "sdf")
-
-
-class RunError(ValueError):
-    """A reconstruction that cannot start (bad reference, output folder in use...)."""
 
 
 def _run_difference(old, new) -> str:
@@ -117,272 +111,6 @@ def _run_difference(old, new) -> str:
 
 # -- references ---------------------------------------------------------------
 
-
-
-def load_reference_mesh(path: str):
-    """``(vertices, faces, scale, center)``: the mesh normalised to a longest
-    side of 1.8 centred at the origin (``x_norm = (x - center) * scale``)."""
-    try:
-        v, f = read_mesh(path, "reference", merge=True)
-    except ValueError as e:
-        raise RunError(str(e)) from None
-    lo, hi = v.min(0), v.max(0)
-    center = (lo + hi) / 2
-    scale = 1.8 / float(np.max(hi - lo))
-    return (v - center) * scale, f, scale, center
-
-
-def load_image_folder(path: str, size: int | None = None):
-    """Masks (and optional depth) with poses from ``path/cameras.json``::
-
-        {"fov": 40, "views": [{"mask": "m0.png", "depth": "d0.exr", "to_world": [[...4x4...]]}, ...]}
-
-    ``fov`` is the horizontal field of view in degrees; masks are single- or
-    multi-channel images (first channel used, > 0.5 inside after /255 for
-    8-bit files); depth, if given, is the distance along the pixel ray (0 off
-    the object). Returns ``(fov, [to_world], masks (N, H, W), depth or None)``.
-    """
-    cam = os.path.join(path, "cameras.json")
-    if not os.path.isfile(cam):
-        raise RunError(f"reference: image folder {path} has no cameras.json with the camera poses")
-    try:
-        with open(cam) as fh:
-            meta = json.load(fh)
-        views = meta["views"]
-        fov = float(meta["fov"])
-    except (ValueError, KeyError, TypeError) as e:
-        raise RunError(f"reference: {cam} is not valid (need 'fov' and 'views'): {e}") from None
-    if not (np.isfinite(fov) and 0.0 < fov < 180.0):
-        raise RunError(f"reference: {cam}: fov: expected the horizontal field of view in degrees, in (0, 180), "
-                       f"got {meta['fov']!r}")
-    if not isinstance(views, list) or not views:
-        raise RunError(f"reference: {cam} lists no views")
-    poses, masks, depths = [], [], []
-    for i, v in enumerate(views):
-        if not isinstance(v, dict) or "to_world" not in v or "mask" not in v:
-            raise RunError(f"reference: view {i} of {cam} needs 'mask' and 'to_world'")
-        try:
-            T = np.asarray(v["to_world"], np.float64)
-        except (TypeError, ValueError):
-            T = np.zeros(0)
-        if T.shape != (4, 4):
-            raise RunError(f"reference: view {i}: to_world must be a 4x4 matrix, got {v['to_world']!r:.60}")
-        problem = rigid_transform_problem(T)
-        if problem:
-            raise RunError(f"reference: view {i}: to_world is not a rigid camera-to-world transform: {problem}")
-        mask_path = os.path.join(path, str(v["mask"]))
-        if not os.path.isfile(mask_path):
-            raise RunError(f"reference: view {i}: mask file {v['mask']!r} not found in {path}")
-        try:
-            img = R.read_exr(mask_path)
-        except ValueError as e:
-            raise RunError(f"reference: view {i}: {e}") from None
-        m = next(iter(img.values()))
-        if masks and m.shape != masks[0].shape:
-            raise RunError(f"reference: view {i} ({v['mask']}) is {m.shape[1]}x{m.shape[0]}, "
-                           f"view 0 is {masks[0].shape[1]}x{masks[0].shape[0]}: all images must match")
-        if m.shape[0] != m.shape[1]:
-            raise RunError(f"reference: view {i} ({v['mask']}) is not square ({m.shape[1]}x{m.shape[0]})")
-        poses.append(T)
-        masks.append(m.astype(np.float32))
-        if "depth" in v:
-            depth_path = os.path.join(path, str(v["depth"]))
-            if not os.path.isfile(depth_path):
-                raise RunError(f"reference: view {i}: depth file {v['depth']!r} not found in {path}")
-            try:
-                d = next(iter(R.read_exr(depth_path).values()))
-            except ValueError as e:
-                raise RunError(f"reference: view {i}: {e}") from None
-            if d.shape != m.shape:
-                raise RunError(f"reference: view {i}: depth {d.shape} and mask {m.shape} differ in size")
-            depths.append(d.astype(np.float32))
-    if depths and len(depths) != len(masks):
-        raise RunError("reference: give depth for every view or for none")
-    return fov, poses, np.stack(masks), (np.stack(depths) if depths else None)
-
-
-def rigid_transform_problem(T) -> str:
-    """What keeps the 4x4 matrix ``T`` from being a rigid transform (finite,
-    last row 0 0 0 1, an orthonormal rotation with determinant +1), or ''."""
-    T = np.asarray(T, np.float64)
-    if not np.all(np.isfinite(T)):
-        return "it holds NaN or Inf"
-    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6):
-        return f"its last row is {T[3].tolist()}, expected [0, 0, 0, 1]"
-    Rm = T[:3, :3]
-    if not np.allclose(Rm.T @ Rm, np.eye(3), atol=1e-3):
-        return "its 3x3 part is not a rotation (columns not orthonormal: scaled, sheared or singular)"
-    if np.linalg.det(Rm) < 0:
-        return "its 3x3 part is a reflection (determinant -1)"
-    return ""
-
-
-def check_views(poses, fov, masks, where: str, box=((-1, -1, -1), (1, 1, 1)), tolerance=0.02) -> None:
-    """RunError unless every view's mask has an inside pixel and the rays of
-    its inside pixels pass through the grid's ``box`` (at most ``tolerance``
-    of them missing it): otherwise the object is outside the box, or the
-    poses follow another axis convention than Mitsuba's (camera looking
-    along its local +z, +y up)."""
-    lo, hi = np.asarray(box[0], np.float64), np.asarray(box[1], np.float64)
-    size = masks.shape[1]
-    for i, (T, m) in enumerate(zip(poses, masks)):
-        inside = np.asarray(m).reshape(-1) > 0.5
-        if not inside.any():
-            raise RunError(f"reference: view {i} of {where}: the mask is empty (no pixel above 0.5)")
-        sensor = mi.load_dict(R.sensor_dict(T, size, fov))
-        ray = R.pixel_rays(sensor)
-        o = np.stack([np.asarray(c.numpy(), np.float64) for c in (ray.o.x, ray.o.y, ray.o.z)], 1)[inside]
-        d = np.stack([np.asarray(c.numpy(), np.float64) for c in (ray.d.x, ray.d.y, ray.d.z)], 1)[inside]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t0, t1 = (lo - o) / d, (hi - o) / d
-        t_near = np.nanmax(np.minimum(t0, t1), axis=1)
-        t_far = np.nanmin(np.maximum(t0, t1), axis=1)
-        miss = ~((t_far >= np.maximum(t_near, 0.0)) & (t_far > 0))
-        if miss.mean() > tolerance:
-            behind = float(np.dot(np.asarray(T)[:3, 2], (lo + hi) / 2 - np.asarray(T)[:3, 3])) <= 0
-            hint = (" the box is behind the camera: cameras.json uses Mitsuba's convention (the camera "
-                    "looks along its local +z); an OpenGL/Blender pose looks down -z"
-                    if behind else " the object is not inside the grid's box [-1, 1]^3 as seen from this camera")
-            raise RunError(f"reference: view {i} of {where}: {100 * miss.mean():.0f} % of the mask's pixels "
-                           f"look past the grid's box;{hint}")
-
-
-def render_references(vertices, faces, poses, size, fov, out_dir, spp=64):
-    """Masks and depth of a reference mesh from each pose, written as EXR."""
-    os.makedirs(out_dir, exist_ok=True)
-    scene = mi.load_dict(R.mask_scene_dict(R.mesh_shape(vertices, faces), poses, size, fov))
-    masks, depths = [], []
-    for i in range(len(poses)):
-        m = R.render_mask(scene, i, spp=spp, seed=i).numpy()
-        dep, _ = R.render_depth(scene, i)
-        dep = dep.numpy().reshape(size, size)
-        R.write_exr(os.path.join(out_dir, f"view_{i:03d}.exr"), {"mask": m, "depth": dep}, size)
-        masks.append(m)
-        depths.append(dep)
-        poll_interrupt()
-    return np.stack(masks).astype(np.float32), np.stack(depths).astype(np.float32)
-
-
-# -- losses -------------------------------------------------------------------
-
-def sign_regularizer(fc, sdf, octree=None, s_constrained=None):
-    """Mean BCE over grid edges whose ends differ in sign (see module docstring);
-    over the octree's minimal edges where ``octree`` is given, on its
-    constrained SDF (``s_constrained`` when already computed)."""
-    if octree is not None:
-        s = octree.constrained(sdf)[0] if s_constrained is None else s_constrained
-        ea, eb = octree.edges
-        total, count = _sign_change_bce(dr.gather(mi.Float, s, ea), dr.gather(mi.Float, s, eb))
-        return total / dr.maximum(count, 1.0)
-    g = fc.grid
-    idx = dr.arange(mi.UInt32, g.n_vertices)
-    total, count = mi.Float(0), mi.Float(0)
-    for axis, (coord, stride) in enumerate(zip(vertex_coords(g, idx), g.vertex_strides)):
-        valid = coord < g.res[axis]
-        t, c = _sign_change_bce(sdf, dr.gather(mi.Float, sdf, idx + stride, valid), valid)
-        total += t
-        count += c
-    return total / dr.maximum(count, 1.0)
-
-
-def _sign_change_bce(a, b, valid=True):
-    """``(sum, count)`` over edges ``(a, b)`` whose ends differ in sign of
-    each end's BCE against the other end's sign."""
-    change = valid & ((a < 0) != (b < 0))
-    bce = _bce_logits(a, dr.select(b > 0, 1.0, 0.0)) + _bce_logits(b, dr.select(a > 0, 1.0, 0.0))
-    return dr.sum(dr.select(change, bce, 0.0)), dr.sum(dr.select(change, 1.0, 0.0))
-
-
-def _bce_logits(x, z):
-    return dr.maximum(x, 0.0) - x * z + dr.log(1.0 + dr.exp(-dr.abs(x)))
-
-
-def trilinear(fc, sdf, p: mi.Point3f):
-    """The grid SDF trilinearly interpolated at points ``p`` (inside the box)."""
-    g = fc.grid
-    lo = mi.Point3f(*[float(x) for x in g.bbox_min])
-    cell = mi.Vector3f(*[float(x) for x in g.cell])
-    u = (p - lo) / cell
-    res = mi.Vector3f(*[float(r) - 1e-4 for r in g.res])
-    u = dr.clip(u, 0.0, res)
-    i = mi.Vector3u(dr.floor(u))
-    t = u - mi.Vector3f(i)
-    sx, sy, sz = g.vertex_strides
-    base = i.x * sx + i.y * sy + i.z * sz
-    out = mi.Float(0)
-    for c in range(8):
-        ox, oy, oz = c & 1, (c >> 1) & 1, (c >> 2) & 1
-        w = (dr.select(ox == 1, t.x, 1 - t.x) * dr.select(oy == 1, t.y, 1 - t.y)
-             * dr.select(oz == 1, t.z, 1 - t.z))
-        out += w * dr.gather(mi.Float, sdf, base + ox * sx + oy * sy + oz * sz)
-    return out
-
-
-# -- the run --------------------------------------------------------------------
-
-class Progress:
-    """Progress on stderr: on a terminal a one-line bar redrawn every
-    iteration; elsewhere (a log file, a pipe) one line every twentieth of the
-    run and at its end, so logs stay short. Both give the loss, the seconds
-    per iteration and the time left."""
-
-    def __init__(self, total, start=0, stream=None):
-        self.total, self.start, self.t0 = total, start, time.perf_counter()
-        self.stream = stream or sys.stderr
-        isatty = getattr(self.stream, "isatty", None)
-        self.tty = bool(isatty and isatty())
-        self.every = max(1, total // 20)
-
-    def update(self, it, loss):
-        done = it + 1
-        frac = done / max(self.total, 1)
-        rate = (time.perf_counter() - self.t0) / max(done - self.start, 1)
-        left = rate * (self.total - done)
-        text = (f"{done}/{self.total} loss {loss:.5f} ({rate:.2f} s/it, "
-                f"{int(left // 60)}:{int(left % 60):02d} left)")
-        if self.tty:
-            self.stream.write(f"\r[{'#' * int(30 * frac):<30}] {text}")
-            if done == self.total:
-                self.stream.write("\n")
-        elif done % self.every == 0 or done == self.total or done == self.start + 1:
-            self.stream.write(f"[fit] {text}\n")
-        self.stream.flush()
-
-
-_SIGINT = {"pending": False}
-
-
-def _on_sigint(signum, frame):
-    if _SIGINT["pending"]:  # a second Ctrl-C: at once
-        raise KeyboardInterrupt
-    _SIGINT["pending"] = True
-
-
-def poll_interrupt() -> None:
-    """Raise KeyboardInterrupt here if SIGINT arrived since the last call
-    (inside :func:`deferred_interrupts`)."""
-    if _SIGINT["pending"]:
-        _SIGINT["pending"] = False
-        raise KeyboardInterrupt("interrupted")
-
-
-@contextlib.contextmanager
-def deferred_interrupts():
-    """Within: SIGINT is remembered and raised as KeyboardInterrupt at the
-    next safe point (:func:`poll_interrupt`: between reference views at
-    start-up, between iterations), never inside a renderer's callback where
-    it could be lost; a second SIGINT interrupts at once."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    _SIGINT["pending"] = False
-    old = signal.signal(signal.SIGINT, _on_sigint)
-    try:
-        yield
-        poll_interrupt()
-    finally:
-        signal.signal(signal.SIGINT, old)
-        _SIGINT["pending"] = False
 
 
 def _plugin_message(e: Exception) -> str:

@@ -96,7 +96,12 @@ class FitConfig:
                           "training views is below this", min=0.0, max=1.0)
 
 
-class ConfigError(ValueError):
+class RunError(ValueError):
+    """A reconstruction that cannot start (bad options or reference, output
+    folder in use...): one line, naming what is wrong."""
+
+
+class ConfigError(RunError):
     """An option out of its bounds; ``option`` is the field's name, the
     message starts with it (the command line names the flag instead)."""
 
