@@ -231,10 +231,10 @@ def _extract_run(args):
     if n ** 3 != len(ck["p_sdf"]) or n < 2:
         raise UsageError(f"--run: {path}: {len(ck['p_sdf'])} SDF values are not a cubic grid's")
     fc = mf.FlexiCubes(n - 1)
-    kw = {k: mf_float(ck[f"p_{k}"]) for k in ("alpha", "beta", "gamma", "deform") if f"p_{k}" in ck}
+    kw = {k: _float32(ck[f"p_{k}"]) for k in ("alpha", "beta", "gamma", "deform") if f"p_{k}" in ck}
     t = time.perf_counter()
     try:
-        mesh = fc.extract(mf_float(ck["p_sdf"]), **kw)
+        mesh = fc.extract(_float32(ck["p_sdf"]), **kw)
     except ValueError as e:
         raise UsageError(f"--run: {path}: {e}") from None
     v, f = mesh.numpy()
@@ -244,7 +244,8 @@ def _extract_run(args):
                                                res=n - 1, frame_scale=scale, frame_center=center.tolist())
 
 
-def mf_float(a):
+def _float32(a):
+    """A flat ``mi.Float`` of a numpy array's values."""
     import mitsuba as mi
     import numpy as np
 
@@ -464,13 +465,14 @@ def cmd_render(args):
         raise UsageError(f"PATH: no such file or folder {path}")
     _select_variant(args)
     from . import pictures as P
+    from .mesh import read_mesh
 
     mode = "normals" if args.normals else "shaded"
     try:
         if os.path.isdir(path):
             img = P.run_picture(path, args.size, args.wireframe, args.turntable, mode)
         else:
-            v, f = P.load_mesh(path)
+            v, f = read_mesh(path, "path")
             img = P.mesh_picture(P.normalize(v), f, args.size, args.wireframe, args.turntable, mode)
     except ValueError as e:
         raise UsageError(f"PATH: {e}") from None

@@ -193,7 +193,7 @@ class Reconstruction:
         self._tri_cache = None  # (octree, corners, weights) of the SDF-loss points
         self.ref_mask_t = [mi.Float(m.ravel()) for m in self.ref_mask]
         self.ref_depth_t = None if self.ref_depth is None else [mi.Float(d.ravel()) for d in self.ref_depth]
-        self.start, self.history, self.snapshots = 0, [], []
+        self.start, self.history = 0, []
         if resume and os.path.isfile(self._ckpt()):
             self._load_checkpoint()
         self._write_run_json()
@@ -288,9 +288,6 @@ class Reconstruction:
             arrays.update(octree_levels=tree.levels, octree_coords=tree.coords)
         if self.err_acc is not None:
             arrays["err_acc"] = self.err_acc
-        if self.snapshots:
-            arrays["snapshots"] = np.stack([s for _, s in self.snapshots])
-            arrays["snapshot_iters"] = np.asarray([i for i, _ in self.snapshots])
         atomic_savez(self._ckpt(), **arrays)
 
     def _load_checkpoint(self):
@@ -327,8 +324,6 @@ class Reconstruction:
                            f"{self.start} or more to continue or rewrite it, or choose another folder "
                            "(nothing was changed)")
         self.history = [list(r) for r in ck["history"]]
-        if "snapshots" in ck:
-            self.snapshots = list(zip(ck["snapshot_iters"].tolist(), list(ck["snapshots"])))
 
     # ---- one iteration
     def step(self, it, timer=None):
@@ -516,14 +511,11 @@ class Reconstruction:
         self.sdf_vals = signed_distance(v, f, self.sdf_pts).astype(np.float32)
 
     def snapshot(self, it):
-        """A small mask render of view 0 (kept in the checkpoint) and the
-        inference mesh of the current parameters, in the reference's
+        """The inference mesh of the current parameters, in the reference's
         coordinates, as ``snapshots/mesh_NNNNN.ply`` (for viewers and the
         frames of ``evolution.png``)."""
         import trimesh
 
-        m = R.render_mask(self.scene, 0, spp=4, seed=it).numpy()
-        self.snapshots.append((it, m.astype(np.float32)))
         sh = self.shape
         cells = sh.fc if sh.octree is None else sh.octree
         with dr.suspend_grad():

@@ -23,6 +23,8 @@ import os
 
 import numpy as np
 
+from .mesh import read_mesh
+
 #: background, wireframe and label colours (RGB, 0-255)
 BACKGROUND = (24, 24, 28)
 WIRE = (20, 24, 36)
@@ -426,14 +428,6 @@ def _columns(n, most=4):
     return min(range(most, 2, -1), key=lambda c: (-n) % c)
 
 
-def load_mesh(path):
-    """``(vertices, faces)`` of a mesh file (numpy), ``ValueError`` naming it when unreadable."""
-    from .mesh import read_mesh
-
-    v, f = read_mesh(path, "path")
-    return v, f
-
-
 def run_frame(run_dir):
     """``(center, scale)`` of a run folder (``views.json`` or ``run.json``), or None."""
     import json
@@ -478,7 +472,7 @@ def evolution(frames, center, scale, size=256, max_frames=8, to_world=None, fov=
     T = default_camera() if to_world is None else to_world
     imgs = []
     for text, mesh in frames:
-        v, f = load_mesh(mesh) if isinstance(mesh, str) else mesh
+        v, f = read_mesh(mesh, "path") if isinstance(mesh, str) else mesh
         v = normalize(v, center, scale)
         imgs.append(label(shaded(v, f, T, fov, size, wireframe=True), text))
     return grid(imgs, cols=_columns(len(imgs), cols))
@@ -626,7 +620,7 @@ def run_picture(run_dir, size=512, wireframe=False, turntable=0, mode="shaded"):
     path = os.path.join(run_dir, "mesh.ply")
     if not os.path.isfile(path):
         raise ValueError(f"{run_dir} holds no mesh.ply (not a finished run of mi-flexicubes)")
-    v, f = load_mesh(path)
+    v, f = read_mesh(path, "path")
     fr = run_frame(run_dir)
     v = normalize(v, *fr) if fr else normalize(v)
     return mesh_picture(v, f, size, wireframe, turntable, mode)

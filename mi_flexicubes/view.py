@@ -23,7 +23,6 @@ imported only where a scene is built.
 
 from __future__ import annotations
 
-import glob
 import json
 import os
 import re
@@ -118,13 +117,9 @@ def tet_boundary(vertices, tets) -> np.ndarray:
 
 
 def _load_run(path: str, notes: list) -> ViewData:
-    snaps = []
-    for p in glob.glob(os.path.join(path, "snapshots", "mesh_*.ply")):
-        m = re.fullmatch(r"mesh_(\d+)\.ply", os.path.basename(p))
-        if m:
-            snaps.append((int(m.group(1)), p))
-    snaps.sort()
-    snapshots = [(it, _read_mesh(p, "snapshot")) for it, p in snaps]
+    from .pictures import snapshot_meshes
+
+    snapshots = [(it, _read_mesh(p, "snapshot")) for it, p in snapshot_meshes(path)]
     mesh_path = os.path.join(path, "mesh.ply")
     if os.path.isfile(mesh_path):
         mesh = _read_mesh(mesh_path, "PATH")

@@ -9,6 +9,7 @@ from PIL import Image
 
 from mi_flexicubes import pictures as P
 from mi_flexicubes import resources
+from mi_flexicubes.mesh import read_mesh
 from mi_flexicubes.cli import main
 from mi_flexicubes.fit import EVOLUTION_FRAMES, PICTURE_SIZE, FitConfig, fit
 
@@ -30,7 +31,7 @@ def covered(img):
 
 @pytest.fixture(scope="module")
 def spot():
-    v, f = P.load_mesh(resources.demo_mesh())
+    v, f = read_mesh(resources.demo_mesh())
     return P.normalize(v), f
 
 

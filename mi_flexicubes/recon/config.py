@@ -194,10 +194,7 @@ def add_arguments(parser, defaults: dict | None = None, only=None) -> None:
         if only is not None and f.name not in only:
             continue
         m = f.metadata
-        default = defaults.get(f.name, f.default if f.default is not getattr(f, "default_factory", None)
-                               else None)
-        if m["kind"] == "ints":
-            default = defaults.get(f.name, ())
+        default = defaults.get(f.name, () if m["kind"] == "ints" else f.default)
         shown = {(): "none", "": "none"}.get(default, default) if not isinstance(default, bool) else None
         text = m["help"] + (f" (default: {shown})" if shown is not None else "")
         kw = dict(dest=f.name, default=None, help=text.replace("%", "%%"))
