@@ -78,6 +78,11 @@ def _select_variant(args):
         raise UsageError(f"--{e}") from None
 
 
+#: the built-in SDFs (``mi_flexicubes.sdf.SHAPES``; named here so that the
+#: parser does not import Mitsuba)
+SHAPE_NAMES = ("sphere", "torus", "cube", "plate", "blade", "wireframe", "ring")
+
+
 def _extract(shape, res, qef, levels=0, tol=0.05):
     import mitsuba as mi
     import numpy as np
@@ -509,8 +514,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "re-extract a fit's last checkpoint (--run); extract its FlexiCubes mesh, "
                                    "write a PLY and print its statistics as JSON. Exit status 3 when the "
                                    "surface is empty (nothing written).")
-    e.add_argument("--shape", default=None, choices=["sphere", "torus", "cube"],
-                   help="the built-in SDF (default sphere, when no --mesh, --grid or --run)")
+    e.add_argument("--shape", default=None, choices=SHAPE_NAMES,
+                   help="the built-in SDF (default sphere, when no --mesh, --grid or --run); plate, blade, "
+                        "wireframe and ring have parts 2 cells of a 64^3 grid thick")
     e.add_argument("--mesh", default=None, metavar="IN", help="a triangle mesh file (.obj, .ply, .stl, ...)")
     e.add_argument("--grid", default=None, metavar="FILE",
                    help="SDF samples: .npy or .npz (key 'sdf' or its first array), shape (nx, ny, nz) indexed "
