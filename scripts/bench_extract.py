@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -151,29 +150,6 @@ def run_worker(method, res, shape, repeats, timeout):
     return {"error": f"exit {p.returncode}: {tail[0][:120]}" + (" (out of memory?)" if p.returncode in (-9, 137) else "")}
 
 
-def machine_info():
-    import drjit as dr
-    import mitsuba as mi
-    import numpy as np
-    import skimage
-
-    import mi_flexicubes as mf
-
-    mf.select_variant("llvm_ad_rgb")
-    cpu = "unknown"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
-    return (f"{cpu}, {os.cpu_count()} cores, {mem:.0f} GiB; Python {platform.python_version()}, "
-            f"mitsuba {mi.__version__}, drjit {dr.__version__}, libLLVM {'.'.join(map(str, mf.check_llvm()))}, "
-            f"numpy {np.__version__}, scikit-image {skimage.__version__}")
-
-
 def fmt(r, key="median_s", digits=3):
     if r is None:
         return "-"
@@ -194,6 +170,9 @@ def main():
     if a.worker:
         worker(a.worker[0], int(a.worker[1]), a.worker[2], int(a.worker[3]))
         return 0
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from _bench_doc import machine_info
+
     info = machine_info()
     print(info, flush=True)
     results = {}
@@ -264,7 +243,6 @@ def main():
                     f"| {res}^3 | {shape} | {res ** 3} | {r['surface_cubes']} | {r['dual_vertices']} | "
                     f"{r['quads']} | {mode} forward | {ph.get('dense', 0):.4f} | {ph.get('surface', 0):.4f} | "
                     f"{ph.get('vertices', 0):.4f} | {ph.get('quads', 0):.4f} | {ph.get('dense', 0) / tot:.0%} |")
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     from _bench_doc import write_section
 
     os.makedirs(os.path.dirname(a.out), exist_ok=True)

@@ -131,7 +131,7 @@ def main():
 
     mf.select_variant("llvm_ad_rgb")
     from _bench_doc import write_section
-    from bench_extract import machine_info
+    from _bench_doc import machine_info
 
     cases = [
         ("spheres 16^3", "spheres", 16, 0.3, False, False),

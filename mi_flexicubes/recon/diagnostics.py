@@ -1,6 +1,6 @@
 """Where a reconstruction's edge points lie against its reference's: the
-analyses behind the edge-site sections of docs/benchmarks.md
-(``scripts/bench_fit.py --edge-sites``).
+analyses behind docs/results/edge_sites.md
+(``scripts/bench_edge_sites.py --edge-sites``).
 
 An edge point (:mod:`mi_flexicubes.metrics`) is a surface sample whose
 normal turns by more than 78.5 degrees within 0.004 in the metrics' frame;

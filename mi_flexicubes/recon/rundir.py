@@ -2,6 +2,8 @@
 checkpoints.
 
 * :func:`file_digest`: the reference file's identity (SHA-256 prefix);
+* :func:`run_identity`: a run's identity (run.json's ``run``): two runs are
+  the same run where their identities are equal;
 * :func:`atomic_json`, :func:`atomic_savez`: write beside the target and
   rename, so a killed run never leaves half a file;
 * :func:`checkpoint_iterations`: how far a checkpoint got;
@@ -29,6 +31,23 @@ def file_digest(path) -> str:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()[:16]
+
+
+def run_identity(reference: str, cfg) -> dict:
+    """The identity of a run of ``cfg`` (a FitConfig) on ``reference``, as
+    run.json stores it under ``run``: the reference's absolute path, its
+    content hash (:func:`file_digest`; a folder: its path again) and the
+    options that act on the optimisation (all but ``iters`` and the output
+    options), through JSON (tuples become lists)."""
+    from .config import OUTPUT_OPTIONS, as_dict
+
+    config = as_dict(cfg)
+    config.pop("iters")
+    for k in OUTPUT_OPTIONS:
+        config.pop(k)
+    ref = os.path.abspath(reference)
+    ident = file_digest(ref) if os.path.isfile(ref) else ref
+    return json.loads(json.dumps({"reference": ref, "reference_id": ident, "config": config}))
 
 
 def checkpoint_iterations(path):

@@ -1,0 +1,370 @@
+"""The reconstruction benchmarks' data: one CSV per kind of measurement in
+docs/results/ (one row per measurement, its options and date in columns),
+and the markdown tables generated from those CSVs alone: the full table of
+each kind in docs/results/<kind>.md, the headline ones in sections of
+docs/benchmarks.md. ``write_tables`` is what every script's ``--tables``
+runs; a measurement adds or replaces its rows (``store``) and then writes
+the tables the same way, so a table never holds anything its CSV lacks."""
+
+from __future__ import annotations
+
+import csv
+import os
+
+from _bench_doc import DOC, write_section
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RESULTS = os.path.join(ROOT, "docs", "results")
+METRICS_DOC = "metrics.md"  # docs/metrics.md, relative to docs/ and docs/results/ as ../metrics.md
+
+#: the paper's Table 2, FlexiCubes at 64^3 (docs/metrics.md)
+PAPER = dict(cd=4.87e-5, f1=0.70, ecd=0.71e-2, ef1=0.43, sa_lt_10deg_pct=1.97)
+
+#: the options of a fit recorded with each measurement (FitConfig fields)
+OPTIONS = ["res", "iters", "views", "batch", "image_size", "depth_loss", "w_sdf", "sdf_scale", "w_dev"]
+
+#: the options of the headline quality table (docs/benchmarks.md): 64 views,
+#: 8 per iteration, the fit's other defaults
+HEADLINE = dict(res="64", iters="1000", views="64", batch="8", image_size="128", depth_loss="norm", w_dev="0.5")
+
+COLUMNS = {
+    "fit_timing": ["date", "machine", "load_1min", "mesh", "res", "views", "batch", "image_size", "depth_loss",
+                   "step_s", "step_rounds_s", "extraction_s", "render_s", "backward_s", "adam_s",
+                   "instrumented_total_s"],
+    "fit_quality": ["date", "source", "mesh"] + OPTIONS + [
+        "cd", "f1", "ecd", "ecd_l1", "ef1", "in_gt_5deg_pct", "sa_lt_10deg_pct", "non_manifold_edges",
+        "non_manifold_vertices", "edge_points_reconstruction", "edge_points_reference", "faces"],
+    "metric_floor": ["date", "mesh", "edge_points_reference", "cd", "f1", "ecd", "ecd_l1", "ef1",
+                     "in_gt_5deg_pct", "sa_lt_10deg_pct", "self_intersecting_edges", "f1_side1", "cd_side18",
+                     "f1_side18"],
+    "edge_seeds": ["date", "mesh", "scored"] + OPTIONS + [
+        "seeds", "edge_points_scored", "edge_points_reference", "ecd_median", "ecd_min", "ecd_max",
+        "ecd_seeds_ok", "ef1_median", "ef1_min", "ef1_max", "ef1_seeds_ok", "wide_creases_pct"],
+    "edge_sites": ["date", "mesh"] + OPTIONS + [
+        "seeds", "min_pct", "cx", "cy", "cz", "other_sites", "fit_pct", "reference_pct", "turn_reference",
+        "turn_fit", "matched_pct"],
+}
+
+#: the kinds each script measures (its --tables regenerates them)
+KINDS = {"bench_fit_timing": ["fit_timing"], "bench_fit_quality": ["fit_quality", "metric_floor"],
+         "bench_edge_sites": ["edge_seeds", "edge_sites"]}
+
+
+def csv_path(kind, results=RESULTS):
+    return os.path.join(results, kind + ".csv")
+
+
+def read_rows(kind, results=RESULTS) -> list[dict]:
+    path = csv_path(kind, results)
+    if not os.path.isfile(path):
+        return []
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def write_rows(kind, rows, results=RESULTS) -> None:
+    os.makedirs(results, exist_ok=True)
+    path = csv_path(kind, results)
+    with open(path + ".tmp", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=COLUMNS[kind], lineterminator="\n")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: "" if r.get(k) is None else r[k] for k in COLUMNS[kind]})
+    os.replace(path + ".tmp", path)
+
+
+def cell(x) -> str:
+    """A value as the CSV stores it: numbers in full (``repr``), None empty."""
+    if x is None:
+        return ""
+    if isinstance(x, bool):
+        return str(x)
+    if isinstance(x, float):
+        return repr(x)
+    return str(x)
+
+
+def options_of(cfg) -> dict:
+    """The recorded options (:data:`OPTIONS`) of a FitConfig, as CSV cells."""
+    return {k: cell(getattr(cfg, k)) for k in OPTIONS}
+
+
+def store(kind, new, key, results=RESULTS) -> None:
+    """Add the rows ``new`` to ``kind``'s CSV. Old rows with the same values
+    in the columns ``key`` as a new one are replaced: the new rows take the
+    place of the first of them, or go at the end."""
+    new = [{k: v if isinstance(v, str) else cell(v) for k, v in r.items()} for r in new]
+    ident = lambda r: tuple(r.get(k, "") for k in key)  # noqa: E731
+    keys = {ident(r) for r in new}
+    out, placed = [], False
+    for r in read_rows(kind, results):
+        if ident(r) not in keys:
+            out.append(r)
+        elif not placed:
+            out += new
+            placed = True
+    write_rows(kind, out if placed else out + new, results)
+
+
+# -- formatting -----------------------------------------------------------------
+
+def _num(s):
+    return None if s in ("", None, "-") else float(s)
+
+
+def fmt(s, spec) -> str:
+    """A CSV cell in the table: ``-`` where empty, else ``format(float, spec)``."""
+    x = _num(s)
+    return "-" if x is None else format(x, spec)
+
+
+def _same(a, b) -> bool:
+    """Two CSV cells hold the same value (numbers compared as numbers)."""
+    try:
+        return float(a) == float(b)
+    except ValueError:
+        return a == b
+
+
+def _int(s) -> str:
+    return "-" if s in ("", None) else str(int(float(s)))
+
+
+def _g(s) -> str:
+    return "-" if s in ("", None) else f"{float(s):g}"
+
+
+def options_label(r) -> str:
+    """The options of a row, compactly: grid, views (per iteration), image
+    size, depth term, L_dev weight, iterations (the SDF loss: :func:`sdf_label`)."""
+    return (f"{r['res']}^3, {r['views']} views ({r['batch']} per it.), {r['image_size']}^2, depth `{r['depth_loss']}`, "
+            f"L_dev {_g(r['w_dev'])}, {r['iters']} it.")
+
+
+def sdf_label(r) -> str:
+    """The SDF loss of a row: ``off``, or its weight and scale."""
+    w = _num(r["w_sdf"])
+    return f"{w:g}, scale {_g(r['sdf_scale'])}" if w else "off"
+
+
+_sdf = sdf_label
+
+
+def _table(header, rows) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + [
+        "| " + " | ".join(r) + " |" for r in rows]
+
+
+# -- the tables of each kind ----------------------------------------------------
+
+QUALITY_HEADER = ["mesh", "SDF loss", "CD", "F1", "ECD", "ECD L1", "EF1", "IN>5 %", "SA<10 %",
+                  "non-manifold e / v", "edge points", "faces"]
+
+
+def _quality_cells(r):
+    return [r["mesh"], _sdf(r), fmt(r["cd"], ".3g"), fmt(r["f1"], ".3f"), fmt(r["ecd"], ".3g"),
+            fmt(r["ecd_l1"], ".3g"), fmt(r["ef1"], ".2f"), fmt(r["in_gt_5deg_pct"], ".1f"),
+            fmt(r["sa_lt_10deg_pct"], ".2f"), f"{_int(r['non_manifold_edges'])} / {_int(r['non_manifold_vertices'])}",
+            f"{_int(r['edge_points_reconstruction'])} / {_int(r['edge_points_reference'])}", _int(r["faces"])]
+
+
+def _paper_row(n_lead):
+    return ["paper, Table 2, FlexiCubes 64^3"] + [""] * (n_lead - 1) + [
+        "yes", f"{PAPER['cd']:.3g}", f"{PAPER['f1']:.2f}", f"{PAPER['ecd']:.3g}", "-", f"{PAPER['ef1']:.2f}", "-",
+        f"{PAPER['sa_lt_10deg_pct']:.2f}", "0 / 0", "-", "-"]
+
+
+def quality_table(rows) -> str:
+    body = [[options_label(r), r["date"], r["source"]] + _quality_cells(r) for r in rows]
+    lines = [
+        "# Reconstruction quality",
+        "",
+        "Generated from `fit_quality.csv` by `scripts/bench_fit_quality.py --tables`; do not edit by hand. "
+        "Fits of the shared meshes (`mi_flexicubes.fit.fit`), scored against their references with the metrics "
+        f"of [metrics.md](../{METRICS_DOC}). `options`: the grid, the views of the rig (rendered per iteration), "
+        "the image size, the depth term, L_dev's weight and the iterations; the other options at the fit's "
+        "defaults of the measurement's date. `SDF loss`: off, or its weight and scale (`sdf_scale`: the grid "
+        "SDF fitted to that multiple of the reference's distance). "
+        "`source`: `fit` measured right after the "
+        "run, `rescore` measured again later on the run's `mesh.ply` (`--rescore`). `edge points`: the "
+        "reconstruction's / the reference's.",
+        "",
+        *_table(["options", "date", "source"] + QUALITY_HEADER, body + [_paper_row(4)]),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def quality_headline(rows) -> str:
+    pick = [r for r in rows if all(_same(r[k], v) for k, v in HEADLINE.items())]
+    when = sorted({r["date"] for r in pick})
+    lines = [
+        "## Reconstruction quality at the recommended options",
+        "",
+        "Generated from `docs/results/fit_quality.csv` by `scripts/bench_fit_quality.py --tables` "
+        f"(measured {', '.join(when) or '-'}). "
+        + (options_label(pick[0]) if pick else "") + "; SDF loss off or at the weight given. Metrics: "
+        f"[metrics.md]({METRICS_DOC}); every option set: [results/fit_quality.md](results/fit_quality.md).",
+        "",
+        *_table(QUALITY_HEADER, [_quality_cells(r) for r in pick] + [_paper_row(1)]),
+    ]
+    return "\n".join(lines)
+
+
+def floor_table(rows) -> str:
+    body = [[r["mesh"], r["date"], _int(r["edge_points_reference"]), fmt(r["cd"], ".3g"), fmt(r["f1"], ".3f"),
+             fmt(r["ecd"], ".3g"), fmt(r["ecd_l1"], ".3g"), fmt(r["ef1"], ".2f"), fmt(r["in_gt_5deg_pct"], ".1f"),
+             fmt(r["sa_lt_10deg_pct"], ".2f"), _int(r["self_intersecting_edges"]), fmt(r["f1_side1"], ".3f"),
+             fmt(r["cd_side18"], ".3g"), fmt(r["f1_side18"], ".2f")] for r in rows]
+    lines = [
+        "# Metric floor: each reference against itself",
+        "",
+        "Generated from `metric_floor.csv` by `scripts/bench_fit_quality.py --tables`; do not edit by hand "
+        "(measured by `scripts/bench_fit_quality.py --calibration`). The same mesh on both sides, sampled "
+        "independently: what the metrics of [metrics.md](../metrics.md) report for a perfect reconstruction. "
+        "`F1, side 1`: F1 with the longest side scaled to 1 instead of the box diagonal (Neural Marching Cubes' "
+        "own unit cube); the last two columns: CD and F1 in the fit's frame (longest side 1.8, "
+        "`normalize=None`), where F1 at 0.003 is bounded by the sampling density far below 1. Where the "
+        "reference has few edge points (koala, spot), ECD and EF1 change with the sampling seed: "
+        "[edge_seeds.md](edge_seeds.md) repeats them over ten.",
+        "",
+        *_table(["mesh", "date", "reference edge points", "CD", "F1", "ECD", "ECD L1", "EF1", "IN>5 %", "SA<10 %",
+                 "self-intersecting edges", "F1, side 1", "CD, side 1.8", "F1, side 1.8"], body),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def _scored(r):
+    if r["scored"] == "reference":
+        return "the reference itself"
+    if r["scored"] == "exact_sdf":
+        return f"exact SDF on the {r['res']}^3 grid, default weights"
+    return f"fit, SDF loss {_sdf(r)}"
+
+
+def _spread(r, name, spec):
+    if r[f"{name}_median"] in ("", None):
+        return ["-", "-", "-"]
+    return [fmt(r[f"{name}_median"], spec), f"{fmt(r[f'{name}_min'], spec)} to {fmt(r[f'{name}_max'], spec)}",
+            f"{_int(r[f'{name}_seeds_ok'])}/{_int(r['seeds'])}"]
+
+
+def seeds_table(rows) -> str:
+    body = [[options_label(r), r["date"], r["mesh"], _scored(r),
+             f"{_g(r['edge_points_scored'])} / {_g(r['edge_points_reference'])}", *_spread(r, "ecd", ".3g"),
+             *_spread(r, "ef1", ".2f"), _int(r["wide_creases_pct"])] for r in rows]
+    lines = [
+        "# ECD and EF1 across sampling seeds",
+        "",
+        "Generated from `edge_seeds.csv` by `scripts/bench_edge_sites.py --tables`; do not edit by hand "
+        "(measured by `scripts/bench_edge_sites.py --edge-seeds N` on finished runs with the options of the "
+        "row; they may be other runs than the quality table's: runs differ through the order of atomic "
+        "floating-point sums). Each mesh is scored against the reference with "
+        "`mi_flexicubes.metrics.edge_metrics` ([metrics.md](../metrics.md)) at seeds 0 to N - 1 (seed k "
+        "samples the scored mesh, seed k + 1 the reference; the quality tables use seed 0): the median, the "
+        f"range, and at how many seeds the paper's value (ECD {PAPER['ecd']:.3g}, EF1 {PAPER['ef1']:.2f}) is "
+        "met. `the reference itself` is a perfect reconstruction; `exact SDF on the grid` is FlexiCubes with "
+        "its default weights on the reference's signed distance at the grid's vertices (no fitting). `edge "
+        "points`: medians, the scored mesh's / the reference's. `on wide creases %`: the median share of the "
+        "scored mesh's edge points within 0.005 of the reference's points on creases found with twice the "
+        "radius (normals more than 78.5 degrees apart within 0.008 instead of 0.004). Where the reference has "
+        "only a few edge points, the perfect reconstruction's ECD and EF1 swing with the sampling, and a "
+        "table's one seed says little.",
+        "",
+        *_table(["options", "date", "mesh", "scored", "edge points", "ECD median", "ECD range",
+                 "seeds ECD <= paper", "EF1 median", "EF1 range", "seeds EF1 >= paper", "on wide creases %"],
+                body),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def sites_table(rows) -> str:
+    body = []
+    for r in rows:
+        if r["other_sites"] not in ("", None):
+            site, turn, matched = f"{_int(r['other_sites'])} other sites", "-", "-"
+        else:
+            site = "(" + ", ".join(fmt(r[c], ".2f") for c in ("cx", "cy", "cz")) + ")"
+            turn = f"{fmt(r['turn_reference'], '.0f')} / {fmt(r['turn_fit'], '.0f')}"
+            matched = fmt(r["matched_pct"], ".0f")
+        body.append([options_label(r), r["date"], r["mesh"], f"fit, SDF loss {_sdf(r)}", site,
+                     fmt(r["fit_pct"], ".0f"), fmt(r["reference_pct"], ".0f"), turn, matched])
+    lines = [
+        "# Where the edge points lie",
+        "",
+        "Generated from `edge_sites.csv` by `scripts/bench_edge_sites.py --tables`; do not edit by hand "
+        "(measured by `scripts/bench_edge_sites.py --edge-sites N`, on finished runs with the options of the "
+        "row). The edge points of each fit and of the reference ([metrics.md](../metrics.md)), pooled over "
+        "the samplings of `edge_metrics` at seeds 0 to N - 1, are joined into sites where they lie within 0.03 "
+        "of each other (`mi_flexicubes.recon.diagnostics.edge_sites`; a 64^3 cell is about 0.013 in this frame, "
+        "whose box diagonal is 1). A site is listed where it holds at least `min_pct` (5) % of the fit's or of "
+        "the reference's pooled edge points, the others summed in one row; `centre` is the mean of its points. "
+        "`turn within 0.004`: the largest angle between the normals of two points of the surface within 0.004 "
+        "of each other, near the site's points (400k samples; `largest_turn`): a point is an edge point where "
+        "that angle exceeds 78.5 degrees. `matched %`: the share of the fit's points at the site within 0.005 "
+        "(EF1's threshold) of a pooled reference edge point.",
+        "",
+        *_table(["options", "date", "mesh", "run", "site centre", "fit's edge points %",
+                 "reference's edge points %", "turn within 0.004, reference / fit (degrees)", "matched %"], body),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def timing_headline(rows) -> str:
+    if not rows:
+        return "## Reconstruction: seconds per iteration\n\nNot measured yet (`scripts/bench_fit_timing.py`)."
+    last = max(r["date"] for r in rows)
+    pick = [r for r in rows if r["date"] == last]
+    body = [[f"{r['res']}^3", f"{r['image_size']}^2", r["batch"], fmt(r["step_s"], ".3f")
+             + (f" ({', '.join(f'{float(x):.3f}' for x in r['step_rounds_s'].split())})" if r["step_rounds_s"] else ""),
+             *(fmt(r[k], ".3f") for k in ("extraction_s", "render_s", "backward_s", "adam_s", "instrumented_total_s"))]
+            for r in pick]
+    r0 = pick[0]
+    lines = [
+        "## Reconstruction: seconds per iteration",
+        "",
+        f"Generated from `docs/results/fit_timing.csv` by `scripts/bench_fit_timing.py --tables` (measured {last}). "
+        f"Machine: {r0['machine']}; load average (1 min) at the start {fmt(r0['load_1min'], '.2f')}.",
+        "",
+        f"{r0['mesh']}.obj, {r0['views']} views, `prb_projective` with sppi = sppc = 0, spp 4, spp_grad 1, "
+        f"sppp 1, guiding none, plus the differentiable depth pass (depth term `{r0['depth_loss']}`); "
+        "`batch`: views rendered per iteration. `step` is the plain time of one iteration: the median over "
+        "rounds of steps after 2 warm-up ones (each round's median in brackets). The split is measured separately "
+        "through `Reconstruction.step(it, timer=...)`, which synchronises the device after every phase and so "
+        "serialises work and inflates the sum: `extraction` is `params.update()` (the extraction, writing the "
+        "mesh, the BVH), `render` the forward renders (mask and depth) and the regularisers' forward, "
+        "`backward` the one backward pass (render adjoints and the extraction's), `Adam` the optimiser step. "
+        "The machine is shared and its speed varies from run to run: compare only numbers of one date.",
+        "",
+        *_table(["grid", "image", "batch", "step (s)", "extraction (s)", "render (s)", "backward (s)", "Adam (s)",
+                 "instrumented total (s)"], body),
+    ]
+    return "\n".join(lines)
+
+
+#: kind -> (docs/results/<kind>.md generator or None, [(benchmarks.md section, generator)])
+TABLES = {
+    "fit_timing": (None, [("fit-timing", timing_headline)]),
+    "fit_quality": (quality_table, [("fit-quality", quality_headline)]),
+    "metric_floor": (floor_table, []),
+    "edge_seeds": (seeds_table, []),
+    "edge_sites": (sites_table, []),
+}
+
+
+def write_tables(kinds, results=RESULTS, doc=DOC) -> list[str]:
+    """Regenerate the markdown of ``kinds`` from their CSVs in ``results``;
+    returns the paths written."""
+    written = []
+    for kind in kinds:
+        rows = read_rows(kind, results)
+        full, sections = TABLES[kind]
+        if full is not None:
+            path = os.path.join(results, kind + ".md")
+            with open(path + ".tmp", "w") as fh:
+                fh.write(full(rows))
+            os.replace(path + ".tmp", path)
+            written.append(path)
+        for name, gen in sections:
+            write_section(name, gen(rows), doc)
+            written.append(f"{doc} ({name})")
+    return written
