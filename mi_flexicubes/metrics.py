@@ -13,7 +13,8 @@ its own box, so errors of scale and position still count). With
 ``normalize=None`` everything is measured in the meshes' own units. The
 sampling itself sets a floor: two independent samplings of one surface are
 about ``sqrt(area / n_points)`` apart (3e-3 for a unit-diagonal block), see
-``docs/benchmarks.md``, section "Metric floor".
+``docs/results/metric_floor.md`` (the definitions and the protocol:
+``docs/metrics.md``).
 
 * **CD**: Chamfer distance, mean squared nearest-neighbour distance from A to
   B plus from B to A. ``cd_l1``: the same with plain distances.
@@ -285,8 +286,7 @@ def edge_metrics(v, f, v_ref, f_ref, n_points: int = 100_000, tau_edge: float = 
     from the same samples: equal to its values for the same arguments and
     ``seed``. Cheap enough to repeat over seeds, which is how to tell a
     reconstruction's ECD/EF1 from sampling noise where a reference has only
-    a few edge points (``docs/benchmarks.md``, "ECD and EF1 across sampling
-    seeds")."""
+    a few edge points (``docs/results/edge_seeds.md``)."""
     pa, na, pb, nb, _ = normalized_samples(v, f, v_ref, f_ref, n_points, normalize, seed)
     return _edge_scores(pa, na, pb, nb, tau_edge, edge_radius, edge_cos)
 

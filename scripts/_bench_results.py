@@ -77,6 +77,8 @@ def cell(x) -> str:
     """A value as the CSV stores it: numbers in full (``repr``), None empty."""
     if x is None:
         return ""
+    if hasattr(x, "item"):  # a numpy scalar
+        x = x.item()
     if isinstance(x, bool):
         return str(x)
     if isinstance(x, float):

@@ -15,14 +15,14 @@ import numpy as np
 
 from _bench_meshes import SHARED, mesh_path
 
-#: the meshes in a fixed order (the shared folder's, else the bundled Spot)
-MESHES = ["block", "bob_tri", "featuretype", "koala", "spot"]
-
-
 def mesh_names(names=None) -> list[str]:
     """``names``, else every mesh of the shared folder; the bundled Spot with
     a message where that folder is absent."""
     if names:
+        missing = [n for n in names if not os.path.isfile(mesh_path(n))]
+        if missing:
+            where = SHARED if os.path.isdir(SHARED) else f"{SHARED} (absent here: only the bundled spot)"
+            sys.exit(f"--meshes: expected meshes of {where}, got {', '.join(missing)}")
         return list(names)
     if os.path.isdir(SHARED):
         return sorted(os.path.splitext(f)[0] for f in os.listdir(SHARED) if f.endswith(".obj"))

@@ -101,7 +101,8 @@ def edge_seeds(a, cfgs):
             ms = [edge_metrics(v, f, rv, rf, seed=k) for k in range(a.edge_seeds)]
             wide = [x for x in (near_wide_creases(v, f, rv, rf, k) for k in range(a.edge_seeds)) if x is not None]
             print(name, label, opts["w_sdf"], json.dumps(ms), wide, flush=True)
-            e, g = _spread([m["ecd"] for m in ms], PAPER["ecd"], True), _spread([m["ef1"] for m in ms], PAPER["ef1"], False)
+            e = _spread([m["ecd"] for m in ms], PAPER["ecd"], True)
+            g = _spread([m["ef1"] for m in ms], PAPER["ef1"], False)
             rows.append(dict(date=time.strftime("%Y-%m-%d"), mesh=name, scored=label, **opts, seeds=a.edge_seeds,
                              edge_points_scored=statistics.median(m["edge_points_reconstruction"] for m in ms),
                              edge_points_reference=statistics.median(m["edge_points_reference"] for m in ms),

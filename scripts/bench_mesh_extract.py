@@ -119,9 +119,8 @@ def write_outputs(rows, missing, source, args):
         "surface, generalised-winding-number sign), then extracted by FlexiCubes (inference, no QEF) and by "
         "scikit-image's `marching_cubes` on the same samples. `sdf (s)`: sampling the field (shared by both); "
         "`extract (s)`: the extraction alone (FlexiCubes after one warm-up run). Metrics against the input "
-        "mesh in the protocol frame of `mi_flexicubes.metrics` (the input's bounding-box diagonal is 1): CD "
-        "(squared), F1 at 0.003, ECD/EF1 on edge points (- where the input has none), SA<10: percentage of "
-        "triangles with an angle under 10 degrees. 2 cores shared with other jobs: times are indicative.",
+        "mesh as defined in [metrics.md](metrics.md) (its frame: the input's bounding-box diagonal is 1). "
+        "2 cores shared with other jobs: times are indicative.",
         "",
         "| mesh | input faces | res | method | sdf (s) | extract (s) | faces | watertight | CD | F1 | ECD | EF1 |"
         " SA<10 % |",

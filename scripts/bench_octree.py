@@ -158,7 +158,7 @@ def main():
         "(leaves near the surface whose trilinear interpolation misses the SDF by more than tol times "
         "their side), 2:1 balanced. CD and F1 (threshold 0.003) as in mi_flexicubes.metrics but in these "
         "units (`normalize=None`; 100k points each, point to point: its floor, a mesh against itself, is "
-        "2.7-5.2e-5 here, see the calibration section); surface CD: the same points against the other mesh's surface (point to surface, "
+        "2.7-5.2e-5 here, see [results/metric_floor.md](results/metric_floor.md)); surface CD: the same points against the other mesh's surface (point to surface, "
         "no such floor), which is what separates the grids here; non-manifold = non-manifold edges + vertices by index; extraction time the "
         "median of 3 after a warm-up, measured side by side in this run.",
         "",
