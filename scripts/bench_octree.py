@@ -68,7 +68,7 @@ def run(names, tols, fine):
 
     mf.select_variant("llvm_ad_rgb")
     from mi_flexicubes import metrics
-    from mi_flexicubes.fit import load_reference_mesh
+    from mi_flexicubes.recon.references import load_reference_mesh
     from mi_flexicubes.mesh_sdf import signed_distance
 
     rows = []
