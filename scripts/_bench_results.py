@@ -40,6 +40,12 @@ COLUMNS = {
     "edge_seeds": ["date", "mesh", "scored"] + OPTIONS + [
         "seeds", "edge_points_scored", "edge_points_reference", "ecd_median", "ecd_min", "ecd_max",
         "ecd_seeds_ok", "ef1_median", "ef1_min", "ef1_max", "ef1_seeds_ok", "wide_creases_pct"],
+    "extract": ["date", "machine", "repeats", "res", "shape", "faces", "grid_s", "extract_s", "mc_s", "extract_over_mc",
+                "train_s", "peak_mb_extract", "peak_mb_mc", "peak_mb_train", "error"],
+    "extract_phases": ["date", "res", "shape", "cubes", "surface_cubes", "dual_vertices", "quads", "mode", "dense_s",
+                       "surface_s", "vertices_s", "quads_s", "dense_share", "error"],
+    "plugin": ["date", "machine", "load_1min", "measurement", "scene", "res", "image_size", "views", "integrator",
+               "pattern", "seconds", "vertices"],
     "edge_sites": ["date", "mesh"] + OPTIONS + [
         "seeds", "min_pct", "cx", "cy", "cz", "other_sites", "fit_pct", "reference_pct", "turn_reference",
         "turn_fit", "matched_pct"],
@@ -47,7 +53,8 @@ COLUMNS = {
 
 #: the kinds each script measures (its --tables regenerates them)
 KINDS = {"bench_fit_timing": ["fit_timing"], "bench_fit_quality": ["fit_quality", "metric_floor"],
-         "bench_edge_sites": ["edge_seeds", "edge_sites"]}
+         "bench_edge_sites": ["edge_seeds", "edge_sites"], "bench_plugin": ["plugin"],
+         "bench_extract": ["extract", "extract_phases"]}
 
 
 def csv_path(kind, results=RESULTS):
@@ -343,6 +350,123 @@ def timing_headline(rows) -> str:
     return "\n".join(lines)
 
 
+def _cell_or_error(r, key, spec):
+    return r["error"] if r.get("error") else fmt(r[key], spec)
+
+
+def extract_headline(rows) -> str:
+    if not rows:
+        return "## Extraction\n\nNot measured yet (`scripts/bench_extract.py`)."
+    last = max(r["date"] for r in rows)
+    pick = [r for r in rows if r["date"] == last]
+    body = [[f"{r['res']}^3", r["shape"], _int(r["faces"]), _cell_or_error(r, "grid_s", ".4f"),
+             _cell_or_error(r, "extract_s", ".3f"), _cell_or_error(r, "mc_s", ".3f"), fmt(r["extract_over_mc"], ".2f"),
+             _cell_or_error(r, "train_s", ".3f"), fmt(r["peak_mb_extract"], ".0f"), fmt(r["peak_mb_mc"], ".0f"),
+             fmt(r["peak_mb_train"], ".0f")] for r in pick]
+    r0 = pick[0]
+    lines = [
+        "## Extraction",
+        "",
+        f"Generated from `docs/results/extract.csv` by `scripts/bench_extract.py --tables` (measured {last}).",
+        "",
+        f"Machine: {r0['machine']}. Variant `llvm_ad_rgb` (CPU).",
+        "",
+        f"Each number is the median of {r0['repeats']} runs after one warm-up run (which compiles the kernels), "
+        "each measurement in its own process, all in one run of the script. `extract` and `train` include "
+        "evaluating every output (and every gradient). `train` uses random alpha, beta, gamma and deformation "
+        "and `loss = sum |v|^2 + mean(L_dev)`; its parameters persist and their gradients are cleared after "
+        "each step, as in an optimisation loop (all five gradients are dense: 1.7 GB at 256^3). Peak memory is "
+        "the growth of the process's peak RSS during the measurement (the SDF grid and, for `train`, the input "
+        "arrays are allocated before it). Where the time goes, phase by phase: "
+        "[results/extract_phases.md](results/extract_phases.md).",
+        "",
+        *_table(["res", "SDF", "faces", "grid (s)", "extract (s)", "skimage MC (s)", "extract / MC",
+                 "train fwd+bwd (s)", "peak MB extract", "peak MB MC", "peak MB train"], body),
+        "",
+        "Targets: grid construction <= 0.1 s at 256^3; extraction at 256^3 within 1.5x of scikit-image's "
+        "marching cubes; training forward + backward at 256^3 under 0.5 s. For reference, the PyTorch "
+        "implementation in kaolin was reported on this kind of machine at about 50 s for grid construction at "
+        "128^3 and about 8 s and 4 GB for training forward + backward at 256^3 (not measured by this script: "
+        "torch is not a dependency).",
+    ]
+    return "\n".join(lines)
+
+
+def extract_phases_table(rows) -> str:
+    body = []
+    for r in rows:
+        if r.get("error"):
+            body.append([r["date"], f"{r['res']}^3", r["shape"], _int(r["cubes"]), r["error"]] + [""] * 8)
+            continue
+        body.append([r["date"], f"{r['res']}^3", r["shape"], _int(r["cubes"]), _int(r["surface_cubes"]),
+                     _int(r["dual_vertices"]), _int(r["quads"]), f"{r['mode']} forward", fmt(r["dense_s"], ".4f"),
+                     fmt(r["surface_s"], ".4f"), fmt(r["vertices_s"], ".4f"), fmt(r["quads_s"], ".4f"),
+                     fmt(float(r["dense_share"]) * 100, ".0f") + "%"])
+    lines = [
+        "# Where the extraction's time goes",
+        "",
+        "Generated from `extract_phases.csv` by `scripts/bench_extract.py --tables`; do not edit by hand. "
+        "Phase times of one extraction (the device is synchronised between phases, so the sum is a little "
+        "above the totals of the extraction table in [benchmarks.md](../benchmarks.md#extraction)). `dense` is "
+        "the only pass over all cubes (8 SDF gathers per cube, the configuration, one `compress`); `surface` "
+        "(ambiguity check and the cube map), `vertices` (dual vertices, L_dev) and `quads` (quads and "
+        "triangles) work on surface cubes only.",
+        "",
+        *_table(["date", "res", "SDF", "cubes", "surface cubes", "dual vertices", "quads", "mode", "dense (s)",
+                 "surface (s)", "vertices (s)", "quads (s)", "dense share"], body),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def plugin_headline(rows) -> str:
+    if not rows:
+        return "## The plugin in a Mitsuba user's loop (`scripts/bench_plugin.py`)\n\nNot measured yet."
+    last = max(r["date"] for r in rows)
+    pick = [r for r in rows if r["date"] == last]
+    loop = {}
+    for r in pick:
+        if r["measurement"] == "loop":
+            loop.setdefault((r["scene"], r["res"], r["image_size"], r["views"]), {})[r["integrator"]] = r["seconds"]
+    body_loop = []
+    for (scene, res, size, views), t in loop.items():
+        d, f = t.get("defaults"), t.get("settings")
+        ratio = f"{float(d) / float(f):.0f}x" if d and f else "-"
+        body_loop.append([scene, f"{res}^3", f"{size}^2", views, fmt(d, ".2f"), fmt(f, ".3f"), ratio])
+    names = {"per_view": "one `dr.backward` per view", "summed": "one `dr.backward` of the summed loss"}
+    body_pattern = [[names.get(r["pattern"], r["pattern"]), fmt(r["seconds"], ".3f")] for r in pick
+                    if r["measurement"] == "pattern"]
+    body_update = [[f"{r['res']}^3", _int(r["vertices"]), fmt(float(r["seconds"]) * 1000, ".1f")] for r in pick
+                   if r["measurement"] == "update"]
+    r0 = pick[0]
+    lines = [
+        "## The plugin in a Mitsuba user's loop (`scripts/bench_plugin.py`)",
+        "",
+        f"Generated from `docs/results/plugin.csv` by `scripts/bench_plugin.py --tables` (measured {last}). "
+        f"Machine: {r0['machine']}; load average (1 min) at the start {fmt(r0['load_1min'], '.2f')}.",
+        "",
+        "One iteration of the tutorial loop: `params.update(opt)`, then per view `mi.render(scene, params, "
+        "sensor=i, spp=4)` and `dr.backward` of its mean absolute difference to a grey image, then "
+        "`opt.step()` on all five parameters. Median seconds per iteration, `prb_projective` with its "
+        "defaults against the settings for the loss: `mask` is `mask_scene_dict` (a black object on a "
+        "constant environment) with `mi_flexicubes.render.mask_integrator()` (camera rays only, "
+        "`sppi = sppc = 0`); `shaded` is `shaded_scene_dict` (grey diffuse, directional light, ambient term) "
+        "with `shaded_integrator()` (`direct_projective`, `sppi = 0`):",
+        "",
+        *_table(["scene", "grid", "image", "views", "defaults (s)", "settings for the loss (s)", "ratio"], body_loop),
+        "",
+        "The same mask loop at 64^3 and 128^2, 4 views, with one backward pass per view or one of the summed "
+        "loss (each backward pass runs the extraction's adjoint once):",
+        "",
+        *_table(["pattern", "seconds per iteration"], body_pattern),
+        "",
+        "What `params.update()` costs after an Adam step (the extraction in training mode, writing the "
+        "mesh, the scene's BVH rebuild), median of 5:",
+        "",
+        *_table(["grid", "mesh vertices", "update (ms)"], body_update),
+    ]
+    return "\n".join(lines)
+
+
 #: kind -> (docs/results/<kind>.md generator or None, [(benchmarks.md section, generator)])
 TABLES = {
     "fit_timing": (None, [("fit-timing", timing_headline)]),
@@ -350,6 +474,9 @@ TABLES = {
     "metric_floor": (floor_table, []),
     "edge_seeds": (seeds_table, []),
     "edge_sites": (sites_table, []),
+    "plugin": (None, [("plugin", plugin_headline)]),
+    "extract": (None, [("extract", extract_headline)]),
+    "extract_phases": (extract_phases_table, []),
 }
 
 

@@ -14,7 +14,9 @@ cube), measures side by side in one run:
 
 Each measurement runs in its own process (so its peak memory is its own),
 warms up once (kernel compilation), then reports the median of ``--repeats``.
-Writes the tables to docs/benchmarks.md.
+Writes rows of docs/results/extract.csv and extract_phases.csv, and the
+tables generated from them (the "extract" section of docs/benchmarks.md,
+docs/results/extract_phases.md; ``--tables``: from the CSVs alone).
 
     .venv/bin/python scripts/bench_extract.py [--res 64 128 256 384] [--repeats 5]
 """
@@ -30,7 +32,6 @@ import subprocess
 import sys
 import time
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 METHODS = ["grid", "infer", "skimage", "train", "split"]
 
 
@@ -150,27 +151,27 @@ def run_worker(method, res, shape, repeats, timeout):
     return {"error": f"exit {p.returncode}: {tail[0][:120]}" + (" (out of memory?)" if p.returncode in (-9, 137) else "")}
 
 
-def fmt(r, key="median_s", digits=3):
-    if r is None:
-        return "-"
-    if "error" in r:
-        return r["error"]
-    return f"{r[key]:.{digits}f}"
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--res", type=int, nargs="+", default=[64, 128, 256, 384])
     ap.add_argument("--shapes", nargs="+", default=["sphere", "cube"])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--timeout", type=int, default=900)
-    ap.add_argument("--out", default=os.path.join(ROOT, "docs", "benchmarks.md"))
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from _bench_runs import add_output_options
+
+    add_output_options(ap)
     ap.add_argument("--worker", nargs=4, metavar=("METHOD", "RES", "SHAPE", "REPEATS"), help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.worker:
         worker(a.worker[0], int(a.worker[1]), a.worker[2], int(a.worker[3]))
         return 0
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    if a.tables:
+        from _bench_results import KINDS, write_tables
+
+        for p in write_tables(KINDS["bench_extract"], a.results, a.doc):
+            print("wrote", p)
+        return 0
     from _bench_doc import machine_info
 
     info = machine_info()
@@ -182,72 +183,37 @@ def main():
                 r = run_worker(method, res, shape, a.repeats, a.timeout)
                 results[(res, shape, method)] = r
                 print(f"{res:4d} {shape:7s} {method:8s} {json.dumps(r)}", flush=True)
-    lines = [
-        "# Benchmarks",
-        "",
-        "## Extraction",
-        "",
-        "Written by `scripts/bench_extract.py` (" + time.strftime("%Y-%m-%d") + "); do not edit by hand.",
-        "",
-        f"Machine: {info}. Variant `llvm_ad_rgb` (CPU).",
-        "",
-        "Each number is the median of "
-        f"{a.repeats} runs after one warm-up run (which compiles the kernels), each measurement in its own "
-        "process, all in one run of the script. `extract` and `train` include evaluating every output "
-        "(and every gradient). `train` uses random alpha, beta, gamma and deformation and "
-        "`loss = sum |v|^2 + mean(L_dev)`; its parameters persist and their gradients are cleared after each "
-        "step, as in an optimisation loop (all five gradients are dense: 1.7 GB at 256^3). Peak memory is the growth of the process's peak RSS during the "
-        "measurement (the SDF grid and, for `train`, the input arrays are allocated before it).",
-        "",
-        "| res | SDF | faces | grid (s) | extract (s) | skimage MC (s) | extract / MC | train fwd+bwd (s) |"
-        " peak MB extract | peak MB MC | peak MB train |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
+    from _bench_results import KINDS, store, write_tables
+
+    day = time.strftime("%Y-%m-%d")
+    rows, phases = [], []
     for res in a.res:
         for shape in a.shapes:
             g, i, s, t = (results[(res, shape, m)] for m in ("grid", "infer", "skimage", "train"))
-            ratio = f"{i['median_s'] / s['median_s']:.2f}" if "error" not in i and "error" not in s else "-"
-            lines.append(
-                f"| {res}^3 | {shape} | {i.get('faces', '-')} | {fmt(g, digits=4)} | {fmt(i)} | {fmt(s)} | {ratio} | "
-                f"{fmt(t)} | {fmt(i, 'peak_extra_mb', 0)} | {fmt(s, 'peak_extra_mb', 0)} | "
-                f"{fmt(t, 'peak_extra_mb', 0)} |")
-    lines += [
-        "",
-        "Targets: grid construction <= 0.1 s at 256^3; extraction at 256^3 within 1.5x of scikit-image's "
-        "marching cubes; training forward + backward at 256^3 under 0.5 s. For reference, the PyTorch "
-        "implementation in kaolin was reported on this kind of machine at about 50 s for grid construction at "
-        "128^3 and about 8 s and 4 GB for training forward + backward at 256^3 (not measured by this script: "
-        "torch is not a dependency).",
-        "",
-        "## Where the time goes",
-        "",
-        "Phase times of one extraction (the device is synchronised between phases, so the sum is a little "
-        "above the totals above). `dense` is the only pass over all cubes (8 SDF gathers per cube, the "
-        "configuration, one `compress`); `surface` (ambiguity check and the cube map), `vertices` (dual "
-        "vertices, L_dev) and `quads` (quads and triangles) work on surface cubes only.",
-        "",
-        "| res | SDF | cubes | surface cubes | dual vertices | quads | mode | dense (s) | surface (s) |"
-        " vertices (s) | quads (s) | dense share |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for res in a.res:
-        for shape in a.shapes:
+            errors = "; ".join(f"{m}: {r['error']}" for m, r in zip(("grid", "extract", "MC", "train"), (g, i, s, t))
+                               if "error" in r)
+            ok = lambda r, k: None if "error" in r else r[k]  # noqa: E731
+            rows.append(dict(date=day, machine=info, repeats=a.repeats, res=res, shape=shape, faces=i.get("faces"),
+                             grid_s=ok(g, "median_s"), extract_s=ok(i, "median_s"), mc_s=ok(s, "median_s"),
+                             extract_over_mc=(i["median_s"] / s["median_s"] if "error" not in i and "error" not in s
+                                              else None),
+                             train_s=ok(t, "median_s"), peak_mb_extract=ok(i, "peak_extra_mb"),
+                             peak_mb_mc=ok(s, "peak_extra_mb"), peak_mb_train=ok(t, "peak_extra_mb"), error=errors))
             r = results[(res, shape, "split")]
             if "error" in r:
-                lines.append(f"| {res}^3 | {shape} | {res ** 3} | {r['error']} |  |  |  |  |  |  |  |  |")
+                phases.append(dict(date=day, res=res, shape=shape, cubes=res ** 3, error=r["error"]))
                 continue
             for mode in ("infer", "train"):
                 ph = r[f"{mode}_phases"]
-                tot = sum(ph.values())
-                lines.append(
-                    f"| {res}^3 | {shape} | {res ** 3} | {r['surface_cubes']} | {r['dual_vertices']} | "
-                    f"{r['quads']} | {mode} forward | {ph.get('dense', 0):.4f} | {ph.get('surface', 0):.4f} | "
-                    f"{ph.get('vertices', 0):.4f} | {ph.get('quads', 0):.4f} | {ph.get('dense', 0) / tot:.0%} |")
-    from _bench_doc import write_section
-
-    os.makedirs(os.path.dirname(a.out), exist_ok=True)
-    write_section("extract", "\n".join(lines[2:]), a.out)
-    print(f"wrote {a.out}")
+                phases.append(dict(date=day, res=res, shape=shape, cubes=res ** 3, surface_cubes=r["surface_cubes"],
+                                   dual_vertices=r["dual_vertices"], quads=r["quads"], mode=mode,
+                                   dense_s=ph.get("dense", 0), surface_s=ph.get("surface", 0),
+                                   vertices_s=ph.get("vertices", 0), quads_s=ph.get("quads", 0),
+                                   dense_share=ph.get("dense", 0) / sum(ph.values())))
+    store("extract", rows, ["date", "res", "shape"], a.results)
+    store("extract_phases", phases, ["date", "res", "shape", "mode"], a.results)
+    for p in write_tables(KINDS["bench_extract"], a.results, a.doc):
+        print("wrote", p)
     return 0
 
 

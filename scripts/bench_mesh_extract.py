@@ -9,8 +9,9 @@ the SDF, the FlexiCubes extraction time, the marching-cubes time, and for
 both meshes CD, F1, ECD, EF1 against the input (``mesh_metrics``, its
 protocol frame: the input's bounding-box diagonal is 1), SA<10 and whether
 the output is watertight. Each (mesh, resolution) runs in its own process
-with a time limit; the table and docs/results/mesh_extract.csv are
-rewritten after every row, so an interrupted run keeps what it measured.
+with a time limit; docs/results/mesh_extract.csv and the table generated
+from it (``--tables``: from the CSV alone) are rewritten after every row,
+so an interrupted run keeps what it measured.
 
     .venv/bin/python scripts/bench_mesh_extract.py [--res 64 128 256] [--meshes spot block ...]
 """
@@ -26,10 +27,9 @@ import sys
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-ROOT = os.path.dirname(HERE)
 sys.path.insert(0, HERE)
 MESHES = ["spot", "bob_tri", "block", "featuretype", "koala"]
-COLUMNS = ["mesh", "faces_in", "res", "method", "sdf_s", "extract_s", "faces", "watertight", "cd", "f1", "ecd",
+COLUMNS = ["date", "mesh", "faces_in", "res", "method", "sdf_s", "extract_s", "faces", "watertight", "cd", "f1", "ecd",
            "ef1", "sa_lt_10deg_pct", "note"]
 
 
@@ -99,20 +99,48 @@ def _fmt(x, digits):
     return str(x)
 
 
-def write_outputs(rows, missing, source, args):
-    from _bench_doc import write_section
+#: the CSV's typed columns (the others are text)
+INTS, FLOATS = ("faces_in", "res", "faces"), ("sdf_s", "extract_s", "cd", "f1", "ecd", "ef1", "sa_lt_10deg_pct")
 
-    os.makedirs(os.path.dirname(args.csv), exist_ok=True)
-    with open(args.csv, "w", newline="") as fh:
+
+def read_rows(path):
+    """The rows of the CSV at ``path``, typed as the measurement wrote them."""
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    for r in rows:
+        for k in INTS + FLOATS:
+            r[k] = None if r[k] == "" else int(r[k]) if k in INTS else float(r[k])
+        r["watertight"] = r["watertight"] == "True"
+    return rows
+
+
+def write_csv(rows, path):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path + ".tmp", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=COLUMNS)
         w.writeheader()
         for r in rows:
             w.writerow({k: r.get(k) for k in COLUMNS})
+    os.replace(path + ".tmp", path)
+
+
+def write_table(rows, doc):
+    """The "mesh-extract" section of ``doc`` from the rows alone (a row
+    without a method is a (mesh, resolution) not measured, its reason in
+    ``note``)."""
+    from _bench_doc import write_section
+
+    missing = [f"{r['mesh']} at {r['res']}^3 ({r['note']})" for r in rows if not r["method"]]
+    rows = [r for r in rows if r["method"]]
+    meshes = sorted({r["mesh"] for r in rows})
+    source = ("Meshes: `../shared/meshes` (see its MANIFEST.md)." if meshes != ["spot"] else
+              "Mesh: spot only (the bundled one where `../shared/meshes` is absent).")
+    when = ", ".join(sorted({r["date"] for r in rows})) or "-"
     lines = [
         "## Mesh extraction (`extract --mesh`)",
         "",
-        "Written by `scripts/bench_mesh_extract.py` (" + time.strftime("%Y-%m-%d") + "); do not edit by hand. "
-        + source,
+        f"Generated from `docs/results/mesh_extract.csv` by `scripts/bench_mesh_extract.py --tables` (measured "
+        f"{when}); do not edit by hand. " + source,
         "",
         "Each input mesh's signed distance sampled on a `res`^3 grid fitted around it (two empty cells of "
         "margin; `mi_flexicubes.mesh_grid.grid_sdf`: exact closest-point distances within 1.5 cells of the "
@@ -136,7 +164,7 @@ def write_outputs(rows, missing, source, args):
         lines += ["", "Repairs reported for the inputs: " + "; ".join(notes) + "."]
     if missing:
         lines += ["", "Not measured: " + "; ".join(missing) + "."]
-    write_section("mesh-extract", "\n".join(lines), args.out)
+    write_section("mesh-extract", "\n".join(lines), doc)
 
 
 def main():
@@ -144,34 +172,36 @@ def main():
     ap.add_argument("--res", type=int, nargs="+", default=[64, 128, 256])
     ap.add_argument("--meshes", nargs="+", default=None)
     ap.add_argument("--timeout", type=int, default=300, help="seconds per (mesh, resolution)")
-    ap.add_argument("--out", default=os.path.join(ROOT, "docs", "benchmarks.md"))
-    ap.add_argument("--csv", default=os.path.join(ROOT, "docs", "results", "mesh_extract.csv"))
+    from _bench_runs import add_output_options
+
+    add_output_options(ap)
     ap.add_argument("--worker", nargs=2, metavar=("MESH", "RES"), help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.worker:
         worker(a.worker[0], int(a.worker[1]))
         return 0
+    path = os.path.join(a.results, "mesh_extract.csv")
+    if a.tables:
+        write_table(read_rows(path), a.doc)
+        print(f"wrote {a.doc} (mesh-extract)")
+        return 0
     from _bench_meshes import SHARED
 
     if os.path.isdir(SHARED):
         names = a.meshes or MESHES
-        source = f"Meshes: `{os.path.relpath(SHARED, ROOT)}` (see its MANIFEST.md)."
     else:
         names = ["spot"]
-        source = (f"`{os.path.relpath(SHARED, ROOT)}` is absent here: only the bundled Spot mesh "
-                  "(mi_flexicubes/resources) was measured.")
-        print(source, flush=True)
-    rows, missing = [], []
+        print(f"{SHARED} not found (the shared benchmark meshes): measuring the bundled spot.obj only", flush=True)
+    rows, day = [], time.strftime("%Y-%m-%d")
     for res in sorted(a.res):
         for name in names:
             r = run_worker(name, res, a.timeout)
-            if isinstance(r, str):
-                missing.append(f"{name} at {res}^3 ({r})")
-            else:
-                rows.extend(r)
+            rows.extend([dict(date=day, mesh=name, res=res, method="", note=r)] if isinstance(r, str)
+                        else [dict(x, date=day) for x in r])
             print(f"{name} {res}: {json.dumps(r)}", flush=True)
-            write_outputs(rows, missing, source, a)
-    print(f"wrote {a.out} and {a.csv}")
+            write_csv(rows, path)
+            write_table(rows, a.doc)
+    print(f"wrote {a.doc} and {path}")
     return 0
 
 

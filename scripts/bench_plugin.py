@@ -1,5 +1,7 @@
 """The plugin in a Mitsuba user's own loop: what one iteration and one
-``params.update()`` cost (section ``plugin`` of docs/benchmarks.md).
+``params.update()`` cost: rows of docs/results/plugin.csv, and the section
+``plugin`` of docs/benchmarks.md generated from it (``--tables``: from the
+CSV alone).
 
 * ``params.update()`` after an Adam step: the extraction (training split),
   writing the mesh and the scene's BVH rebuild, at several resolutions;
@@ -10,6 +12,7 @@
 Run: ``.venv/bin/python scripts/bench_plugin.py`` (a few minutes).
 """
 
+import argparse
 import os
 import platform
 import statistics
@@ -17,7 +20,8 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _bench_doc import write_section  # noqa: E402
+from _bench_results import KINDS, store, write_tables  # noqa: E402
+from _bench_runs import add_output_options  # noqa: E402
 
 
 def _scene(res, size, views, integrator, shaded=False):
@@ -79,6 +83,14 @@ def update_seconds(res, iters=5):
 
 
 def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="only the 16^3 loops and a 32^3 update (a check)")
+    add_output_options(ap)
+    a = ap.parse_args()
+    if a.tables:
+        for p in write_tables(KINDS["bench_plugin"], a.results, a.doc):
+            print("wrote", p)
+        return 0
     import drjit as dr
     import mitsuba as mi
 
@@ -87,60 +99,40 @@ def main():
 
     variant = mf.select_variant(os.environ.get("MI_FLEXICUBES_VARIANT", "llvm_ad_rgb"))
     load = os.getloadavg()[0]
-    rows_loop = []
+    info = (f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores; {variant}, mitsuba "
+            f"{mi.__version__}, drjit {dr.__version__}")
+    base = dict(date=time.strftime("%Y-%m-%d"), machine=info, load_1min=f"{load:.2f}")
+    sizes = ((16, 32, 4),) if a.quick else ((16, 32, 4), (64, 128, 4))
+    rows = []
     for kind, fast_integrator in (("mask", mask_integrator()), ("shaded", shaded_integrator())):
-        for res, size, views in ((16, 32, 4), (64, 128, 4)):
+        for res, size, views in sizes:
             shaded = kind == "shaded"
             default = loop_seconds(res, size, views, {"type": "prb_projective"}, iters=2 if res > 16 else 3,
                                    warm=1, shaded=shaded)
             fast = loop_seconds(res, size, views, fast_integrator, shaded=shaded)
-            rows_loop.append(f"| {kind} | {res}^3 | {size}^2 | {views} | {default:.2f} | {fast:.3f} | "
-                             f"{default / fast:.0f}x |")
-            print(rows_loop[-1], flush=True)
-    summed = loop_seconds(64, 128, 4, mask_integrator(), summed=True)
-    per_view = float(rows_loop[1].split("|")[6])
-    rows_pattern = [f"| one `dr.backward` per view | {per_view:.3f} |",
-                    f"| one `dr.backward` of the summed loss | {summed:.3f} |"]
-    print(rows_pattern, flush=True)
-    rows_update = []
-    for res in (32, 64, 128):
+            for integrator, sec in (("defaults", default), ("settings", fast)):
+                rows.append(dict(base, measurement="loop", scene=kind, res=res, image_size=size, views=views,
+                                 integrator=integrator, seconds=sec))
+            print(kind, res, size, views, default, fast, flush=True)
+            if kind == "mask" and res == sizes[-1][0]:
+                rows.append(dict(base, measurement="pattern", scene=kind, res=res, image_size=size, views=views,
+                                 integrator="settings", pattern="per_view", seconds=fast))
+    res, size, views = sizes[-1]
+    summed = loop_seconds(res, size, views, mask_integrator(), summed=True)
+    rows.append(dict(base, measurement="pattern", scene="mask", res=res, image_size=size, views=views,
+                     integrator="settings", pattern="summed", seconds=summed))
+    print("summed", summed, flush=True)
+    for res in ((32,) if a.quick else (32, 64, 128)):
         sec, nv = update_seconds(res)
-        rows_update.append(f"| {res}^3 | {nv} | {sec * 1000:.1f} |")
-        print(rows_update[-1], flush=True)
-    info = (f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores; {variant}, mitsuba "
-            f"{mi.__version__}, drjit {dr.__version__}")
-    write_section("plugin", "\n".join([
-        "## The plugin in a Mitsuba user's loop (`scripts/bench_plugin.py`)",
-        "",
-        f"Written {time.strftime('%Y-%m-%d')}. Machine: {info}; load average (1 min) at the start {load:.2f}.",
-        "",
-        "One iteration of the tutorial loop: `params.update(opt)`, then per view `mi.render(scene, params, "
-        "sensor=i, spp=4)` and `dr.backward` of its mean absolute difference to a grey image, then "
-        "`opt.step()` on all five parameters. Median seconds per iteration, `prb_projective` with its "
-        "defaults against the settings for the loss: `mask` is `mask_scene_dict` (a black object on a "
-        "constant environment) with `mi_flexicubes.render.mask_integrator()` (camera rays only, "
-        "`sppi = sppc = 0`); `shaded` is `shaded_scene_dict` (grey diffuse, directional light, ambient term) "
-        "with `shaded_integrator()` (`direct_projective`, `sppi = 0`):",
-        "",
-        "| scene | grid | image | views | defaults (s) | settings for the loss (s) | ratio |",
-        "|---|---|---|---|---|---|---|",
-        *rows_loop,
-        "",
-        "The same mask loop at 64^3 and 128^2, 4 views, with one backward pass per view or one of the summed "
-        "loss (each backward pass runs the extraction's adjoint once):",
-        "",
-        "| pattern | seconds per iteration |",
-        "|---|---|",
-        *rows_pattern,
-        "",
-        "What `params.update()` costs after an Adam step (the extraction in training mode, writing the "
-        "mesh, the scene's BVH rebuild), median of 5:",
-        "",
-        "| grid | mesh vertices | update (ms) |",
-        "|---|---|---|",
-        *rows_update,
-    ]))
+        rows.append(dict(base, measurement="update", res=res, image_size=64, views=1, integrator="defaults",
+                         seconds=sec, vertices=nv))
+        print("update", res, nv, sec, flush=True)
+    store("plugin", rows, ["date", "measurement", "scene", "res", "image_size", "views", "integrator", "pattern"],
+          a.results)
+    for p in write_tables(KINDS["bench_plugin"], a.results, a.doc):
+        print("wrote", p)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -15,7 +15,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(ROOT, "docs", "results")
 DOC = os.path.join(ROOT, "docs", "benchmarks.md")
 #: the scripts whose --tables write the tables generated from docs/results
-SCRIPTS = ("bench_fit_timing.py", "bench_fit_quality.py", "bench_edge_sites.py")
+SCRIPTS = ("bench_extract.py", "bench_mesh_extract.py", "bench_fit_timing.py", "bench_fit_quality.py",
+           "bench_edge_sites.py", "bench_plugin.py")
 
 
 def _regenerate(tmp_path):
