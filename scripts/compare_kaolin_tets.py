@@ -55,7 +55,7 @@ def main():
         o = measure(*ours.numpy(), sv, sf, 1.0 / R)
         tu = ours.untangle()
         u = measure(*tu.numpy(), sv, sf, 1.0 / R)
-        from bench_untangle import near_self_intersection
+        from _bench_tets import near_self_intersection
 
         bad = np.nonzero(tu.signed_volumes().numpy() <= 0)[0]
         u["note"] = f"{len(bad)} inverted, {near_self_intersection(tu, bad, 1.0 / R)} of them at a self-intersection"
