@@ -433,8 +433,9 @@ def plugin_headline(rows) -> str:
         ratio = f"{float(d) / float(f):.0f}x" if d and f else "-"
         body_loop.append([scene, f"{res}^3", f"{size}^2", views, fmt(d, ".2f"), fmt(f, ".3f"), ratio])
     names = {"per_view": "one `dr.backward` per view", "summed": "one `dr.backward` of the summed loss"}
-    body_pattern = [[names.get(r["pattern"], r["pattern"]), fmt(r["seconds"], ".3f")] for r in pick
-                    if r["measurement"] == "pattern"]
+    patterns = [r for r in pick if r["measurement"] == "pattern"]
+    body_pattern = [[names.get(r["pattern"], r["pattern"]), fmt(r["seconds"], ".3f")] for r in patterns]
+    pattern_setting = (patterns[0]["res"], patterns[0]["image_size"], patterns[0]["views"]) if patterns else "---"
     body_update = [[f"{r['res']}^3", _int(r["vertices"]), fmt(float(r["seconds"]) * 1000, ".1f")] for r in pick
                    if r["measurement"] == "update"]
     r0 = pick[0]
@@ -454,8 +455,8 @@ def plugin_headline(rows) -> str:
         "",
         *_table(["scene", "grid", "image", "views", "defaults (s)", "settings for the loss (s)", "ratio"], body_loop),
         "",
-        "The same mask loop at 64^3 and 128^2, 4 views, with one backward pass per view or one of the summed "
-        "loss (each backward pass runs the extraction's adjoint once):",
+        "The same mask loop at {}^3 and {}^2, {} views, with one backward pass per view or one of the summed "
+        "loss (each backward pass runs the extraction's adjoint once):".format(*pattern_setting),
         "",
         *_table(["pattern", "seconds per iteration"], body_pattern),
         "",
