@@ -44,6 +44,13 @@ COLUMNS = {
                 "train_s", "peak_mb_extract", "peak_mb_mc", "peak_mb_train", "error"],
     "extract_phases": ["date", "res", "shape", "cubes", "surface_cubes", "dual_vertices", "quads", "mode", "dense_s",
                        "surface_s", "vertices_s", "quads_s", "dense_share", "error"],
+    "octree": ["date", "machine", "mesh", "grid", "leaves", "vertices", "triangles", "surface_cd", "cd", "f1",
+               "non_manifold", "boundary_edges", "extract_s"],
+    "octree_fit": ["date", "mesh", "iters", "grid", "triangles", "cd", "f1", "mask_iou", "non_manifold", "seconds"],
+    "untangle": ["date", "machine", "fields", "sd", "mode", "tets", "inverted", "vertices_moved", "after_untangle",
+                 "at_self_intersection", "steiner_points", "longest_edge_cells", "untangle_s"],
+    "kaolin_tets": ["date", "field", "mesh", "tets", "negative_pct", "zero_volume", "volume", "abs_volume",
+                    "boundary_over_surface", "longest_edge_cells", "inverted_remaining", "at_self_intersection"],
     "plugin": ["date", "machine", "load_1min", "measurement", "scene", "res", "image_size", "views", "integrator",
                "pattern", "seconds", "vertices"],
     "edge_sites": ["date", "mesh"] + OPTIONS + [
@@ -54,7 +61,8 @@ COLUMNS = {
 #: the kinds each script measures (its --tables regenerates them)
 KINDS = {"bench_fit_timing": ["fit_timing"], "bench_fit_quality": ["fit_quality", "metric_floor"],
          "bench_edge_sites": ["edge_seeds", "edge_sites"], "bench_plugin": ["plugin"],
-         "bench_extract": ["extract", "extract_phases"]}
+         "bench_extract": ["extract", "extract_phases"], "bench_octree": ["octree"],
+         "bench_untangle": ["untangle"], "compare_kaolin_tets": ["kaolin_tets"]}
 
 
 def csv_path(kind, results=RESULTS):
@@ -203,7 +211,7 @@ def quality_table(rows) -> str:
     return "\n".join(lines) + "\n"
 
 
-def quality_headline(rows) -> str:
+def quality_headline(rows, results=RESULTS) -> str:
     pick = [r for r in rows if all(_same(r[k], v) for k, v in HEADLINE.items())]
     when = sorted({r["date"] for r in pick})
     lines = [
@@ -318,7 +326,7 @@ def sites_table(rows) -> str:
     return "\n".join(lines) + "\n"
 
 
-def timing_headline(rows) -> str:
+def timing_headline(rows, results=RESULTS) -> str:
     if not rows:
         return "## Reconstruction: seconds per iteration\n\nNot measured yet (`scripts/bench_fit_timing.py`)."
     last = max(r["date"] for r in rows)
@@ -354,7 +362,7 @@ def _cell_or_error(r, key, spec):
     return r["error"] if r.get("error") else fmt(r[key], spec)
 
 
-def extract_headline(rows) -> str:
+def extract_headline(rows, results=RESULTS) -> str:
     if not rows:
         return "## Extraction\n\nNot measured yet (`scripts/bench_extract.py`)."
     last = max(r["date"] for r in rows)
@@ -418,7 +426,111 @@ def extract_phases_table(rows) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plugin_headline(rows) -> str:
+def octree_section(rows, results=RESULTS) -> str:
+    """The octree section: the extraction rows of ``rows`` and the fits of
+    octree_fit.csv, each of its latest date."""
+    def latest(rs):
+        last = max((r["date"] for r in rs), default=None)
+        return [r for r in rs if r["date"] == last], last
+    pick, when = latest(rows)
+    fits, when_fit = latest(read_rows("octree_fit", results))
+    machine = pick[0]["machine"] if pick else "-"
+    lines = [
+        "## Adaptive octree versus uniform grids (`scripts/bench_octree.py`)",
+        "",
+        f"Generated from `docs/results/octree.csv` and `octree_fit.csv` by `scripts/bench_octree.py --tables` "
+        f"(measured {when or '-'}). Machine: {machine}, llvm_ad_rgb. Each mesh scaled to a longest "
+        "side of 1.8; its signed distance (mi_flexicubes.mesh_sdf) sampled at the free vertices and extracted "
+        "in inference mode, no optimisation. Octrees: a 32^3 root refined by `Octree.refine_by_sdf` "
+        "(leaves near the surface whose trilinear interpolation misses the SDF by more than tol times "
+        "their side), 2:1 balanced. CD and F1 (threshold 0.003) as in mi_flexicubes.metrics but in these "
+        "units (`normalize=None`; 100k points each, point to point: its floor, a mesh against itself, is "
+        "2.7-5.2e-5 here, see [results/metric_floor.md](results/metric_floor.md)); surface CD: the same points "
+        "against the other mesh's surface (point to surface, no such floor), which is what separates the grids "
+        "here; non-manifold = non-manifold edges + vertices by index; extraction time the median of 3 after a "
+        "warm-up, measured side by side in this run.",
+        "",
+        "| mesh | grid | leaves | vertices | triangles | surface CD | CD | F1 | non-manifold | boundary edges "
+        "| extract (s) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    lines += [f"| {r['mesh']} | {r['grid']} | {_int(r['leaves'])} | {_int(r['vertices'])} | {_int(r['triangles'])} | "
+              f"{fmt(r['surface_cd'], '.3e')} | {fmt(r['cd'], '.3e')} | {fmt(r['f1'], '.3f')} | "
+              f"{_int(r['non_manifold'])} | {_int(r['boundary_edges'])} | {fmt(r['extract_s'], '.3f')} |" for r in pick]
+    lines += ["", "The paper's Figure 14 (reconstruction, other units): uniform 32^3 2.1k triangles at CD 4.3, "
+              "adaptive 64^3 4.5k at CD 2.5."]
+    if fits:
+        lines += ["", f"In the reconstruction loop (`mi-flexicubes fit`, bundled {fits[0]['mesh']}.obj, 8 views of "
+                  f"128^2 with depth, {fits[0]['iters']} iterations, batch 4; measured {when_fit}): refinement at "
+                  "half the iterations splits the half of the surface cells with the largest running image-loss "
+                  "gradient (`--refine-at`, `--refine-fraction 0.5`). Final inference mesh against the reference "
+                  "(CD and F1 as in its `metrics.json`: the frame of the reference's unit diagonal):", "",
+                  "| grid | triangles | CD | F1 | mask IoU | non-manifold | seconds |",
+                  "|---|---:|---:|---:|---:|---:|---:|"]
+        lines += [f"| {r['grid']} | {_int(r['triangles'])} | {fmt(r['cd'], '.3e')} | {fmt(r['f1'], '.3f')} | "
+                  f"{fmt(r['mask_iou'], '.3f')} | {_int(r['non_manifold'])} | {fmt(r['seconds'], '.0f')} |"
+                  for r in fits]
+    return "\n".join(lines)
+
+
+def untangle_section(rows, results=RESULTS) -> str:
+    last = max((r["date"] for r in rows), default="-")
+    pick = [r for r in rows if r["date"] == last]
+    machine = pick[0]["machine"] if pick else "-"
+    body = [[r["fields"], r["sd"], r["mode"], _int(r["tets"]), _int(r["inverted"]), _int(r["vertices_moved"]),
+             _int(r["after_untangle"]), _int(r["at_self_intersection"]), _int(r["steiner_points"]),
+             fmt(r["longest_edge_cells"], ".2f"), fmt(r["untangle_s"], ".1f")] for r in pick]
+    lines = [
+        "## Repairing deformed tets (`untangle()`)",
+        "",
+        f"Generated from `docs/results/untangle.csv` by `scripts/bench_untangle.py --tables` (measured {last}). "
+        f"Machine: {machine}. "
+        "12 fields per row (unions of spheres, uniform and binary random signs), raw deformation drawn with "
+        "standard deviation `sd` (FlexiCubes bounds it to half a cell with a tanh); `vertices moved` is "
+        "`untangle(flips=False, steiner=False)` (smoothing and per-vertex placement only), `untangle()` the full "
+        "repair (also 3-2/4-4 flips and edge splits; `mi_flexicubes/untangle.py`). Every repaired mesh was "
+        "checked: bounded by exactly the surface, no face in three tets, total volume unchanged. `at "
+        "self-intersection`: remaining inverted tets within 0.3 cells of a place where the extracted surface "
+        "intersects itself, where no positively oriented tet mesh bounded by that surface exists.",
+        "",
+        "| fields | sd | mode | tets | inverted | vertices moved | after untangle() | of those at self-intersection | "
+        "Steiner points | longest edge (cells) | untangle() s (all meshes) |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        *("| " + " | ".join(c) + " |" for c in body),
+    ]
+    return "\n".join(lines)
+
+
+def kaolin_tets_section(rows, results=RESULTS) -> str:
+    last = max((r["date"] for r in rows), default="-")
+    body = []
+    for r in (r for r in rows if r["date"] == last):
+        note = ("" if r["inverted_remaining"] in ("", None) else
+                f"{_int(r['inverted_remaining'])} inverted, {_int(r['at_self_intersection'])} of them at a "
+                "self-intersection")
+        body.append([r["field"], r["mesh"], _int(r["tets"]), fmt(r["negative_pct"], ".1f"), _int(r["zero_volume"]),
+                     fmt(r["volume"], ".4f"), fmt(r["abs_volume"], ".4f"), fmt(r["boundary_over_surface"], ".2f"),
+                     fmt(r["longest_edge_cells"], ".2f"), note])
+    lines = [
+        "## Tetrahedral meshes against kaolin's",
+        "",
+        "Generated from `docs/results/kaolin_tets.csv` by `scripts/compare_kaolin_tets.py --tables` (measured "
+        f"{last}) on the kaolin fixtures (inference mode). Volumes are relative "
+        "to the volume the surface encloses; boundary = boundary triangles of the tet mesh / surface triangles "
+        "(1.00: bounded by exactly the surface). `untangle()` repairs the tets that the fixtures' strong "
+        "deformation inverted (smoothing, flips, edge splits; `docs/tetmesh.md`); `remaining`: its inverted tets, "
+        "and how many lie within 0.3 cells of a self-intersection of the extracted surface (where no positive "
+        "tet mesh bounded by it exists). See `docs/tetmesh.md`.",
+        "",
+        "| field | mesh | tets | negative % | zero-volume | volume | abs. volume | boundary / surface | longest edge (cells) "
+        "| remaining |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+        *("| " + " | ".join(c) + " |" for c in body),
+    ]
+    return "\n".join(lines)
+
+
+def plugin_headline(rows, results=RESULTS) -> str:
     if not rows:
         return "## The plugin in a Mitsuba user's loop (`scripts/bench_plugin.py`)\n\nNot measured yet."
     last = max(r["date"] for r in rows)
@@ -478,6 +590,9 @@ TABLES = {
     "plugin": (None, [("plugin", plugin_headline)]),
     "extract": (None, [("extract", extract_headline)]),
     "extract_phases": (extract_phases_table, []),
+    "octree": (None, [("octree", octree_section)]),
+    "untangle": (None, [("tets-untangle", untangle_section)]),
+    "kaolin_tets": (None, [("tets", kaolin_tets_section)]),
 }
 
 
@@ -495,6 +610,6 @@ def write_tables(kinds, results=RESULTS, doc=DOC) -> list[str]:
             os.replace(path + ".tmp", path)
             written.append(path)
         for name, gen in sections:
-            write_section(name, gen(rows), doc)
+            write_section(name, gen(rows, results), doc)
             written.append(f"{doc} ({name})")
     return written

@@ -13,8 +13,9 @@ signed distance is sampled on
 and extracted in inference mode (no optimisation: the SDF is exact at the
 free vertices). Reports triangles, the Chamfer distance to the reference
 (mi_flexicubes.metrics, 100k points each), manifold checks, and the median
-extraction time side by side in this run. Writes its section of
-docs/benchmarks.md.
+extraction time side by side in this run. Writes rows of
+docs/results/octree.csv and octree_fit.csv, and the section of
+docs/benchmarks.md generated from them (``--tables``: from the CSVs alone).
 
     .venv/bin/python scripts/bench_octree.py [--meshes spot bob_tri] [--tol 0.02]
 """
@@ -140,53 +141,36 @@ def main():
     ap.add_argument("--meshes", nargs="+", default=["spot", "bob_tri"])
     ap.add_argument("--tol", type=float, nargs="+", default=[0.1, 0.05, 0.03])
     ap.add_argument("--fine", action="store_true", help="also the uniform 128^3 grid")
-    ap.add_argument("--no-write", action="store_true")
     ap.add_argument("--fit-iters", type=int, default=300,
                     help="iterations of the reconstruction comparison (0: skip it)")
+    from _bench_results import KINDS, store, write_tables
+    from _bench_runs import add_output_options
+
+    add_output_options(ap)
     a = ap.parse_args()
+    if a.tables:
+        for p in write_tables(KINDS["bench_octree"], a.results, a.doc):
+            print("wrote", p)
+        return 0
     if not os.path.isdir(SHARED):
         print(f"[bench_octree] {SHARED} is absent: using the bundled spot.obj only")
-    rows = run(a.meshes, a.tol, a.fine)
     import platform
 
-    lines = [
-        "## Adaptive octree versus uniform grids (`scripts/bench_octree.py`)",
-        "",
-        f"Machine: {platform.machine()}, {os.cpu_count()} cores, llvm_ad_rgb. Each mesh scaled to a longest "
-        "side of 1.8; its signed distance (mi_flexicubes.mesh_sdf) sampled at the free vertices and extracted "
-        "in inference mode, no optimisation. Octrees: a 32^3 root refined by `Octree.refine_by_sdf` "
-        "(leaves near the surface whose trilinear interpolation misses the SDF by more than tol times "
-        "their side), 2:1 balanced. CD and F1 (threshold 0.003) as in mi_flexicubes.metrics but in these "
-        "units (`normalize=None`; 100k points each, point to point: its floor, a mesh against itself, is "
-        "2.7-5.2e-5 here, see [results/metric_floor.md](results/metric_floor.md)); surface CD: the same points against the other mesh's surface (point to surface, "
-        "no such floor), which is what separates the grids here; non-manifold = non-manifold edges + vertices by index; extraction time the "
-        "median of 3 after a warm-up, measured side by side in this run.",
-        "",
-        "| mesh | grid | leaves | vertices | triangles | surface CD | CD | F1 | non-manifold | boundary edges "
-        "| extract (s) |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-    ]
-    for r in rows:
-        lines.append(f"| {r['mesh']} | {r['config']} | {r['leaves']} | {r['vertices']} | {r['faces']} | "
-                     f"{r['scd']:.3e} | {r['cd']:.3e} | {r['f1']:.3f} | {r['nm']} | {r['boundary']} | {r['seconds']:.3f} |")
-    lines += ["", "The paper's Figure 14 (reconstruction, other units): uniform 32^3 2.1k triangles at CD 4.3, "
-              "adaptive 64^3 4.5k at CD 2.5."]
+    day, machine = time.strftime("%Y-%m-%d"), f"{platform.machine()}, {os.cpu_count()} cores"
+    rows = [dict(date=day, machine=machine, mesh=r["mesh"], grid=r["config"], leaves=r["leaves"],
+                 vertices=r["vertices"], triangles=r["faces"], surface_cd=r["scd"], cd=r["cd"], f1=r["f1"],
+                 non_manifold=r["nm"], boundary_edges=r["boundary"], extract_s=r["seconds"])
+            for r in run(a.meshes, a.tol, a.fine)]
+    store("octree", rows, ["date", "mesh", "grid"], a.results)
     if a.fit_iters:
-        fr = fit_rows(a.fit_iters)
-        lines += ["", f"In the reconstruction loop (`mi-flexicubes fit`, bundled spot.obj, 8 views of 128^2 with depth, "
-                  f"{a.fit_iters} iterations, batch 4): refinement at half the iterations splits the half of the "
-                  "surface cells with the largest running image-loss gradient (`--refine-at`, "
-                  "`--refine-fraction 0.5`). Final inference mesh against the reference (CD and F1 as in its "
-                  "`metrics.json`: the frame of the reference's unit diagonal):", "",
-                  "| grid | triangles | CD | F1 | mask IoU | non-manifold | seconds |", "|---|---:|---:|---:|---:|---:|---:|"]
-        lines += [f"| {r['config']} | {r['faces']} | {r['cd']:.3e} | {r['f1']:.3f} | {r['iou']:.3f} | {r['nm']} | "
-                  f"{r['seconds']:.0f} |" for r in fr]
-    if not a.no_write:
-        from _bench_doc import write_section
-
-        write_section("octree", "\n".join(lines))
-    print("\n".join(lines))
+        fits = [dict(date=day, mesh="spot", iters=a.fit_iters, grid=r["config"], triangles=r["faces"], cd=r["cd"],
+                     f1=r["f1"], mask_iou=r["iou"], non_manifold=r["nm"], seconds=r["seconds"])
+                for r in fit_rows(a.fit_iters)]
+        store("octree_fit", fits, ["date", "iters", "grid"], a.results)
+    for p in write_tables(KINDS["bench_octree"], a.results, a.doc):
+        print("wrote", p)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

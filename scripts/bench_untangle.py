@@ -13,7 +13,9 @@ points added, how many of the remaining inverted tets lie within 0.3 cells
 of a self-intersection of the extracted surface (where no positive tet mesh
 bounded by it exists), the longest tet edge and the seconds untangle() took.
 Conformity (boundary = surface, no face in three tets, total volume) is
-checked on every mesh. Writes the `tets-untangle` section of docs/benchmarks.md.
+checked on every mesh. Writes rows of docs/results/untangle.csv and the
+`tets-untangle` section of docs/benchmarks.md generated from it
+(``--tables``: from the CSV alone).
 
     .venv/bin/python scripts/bench_untangle.py
 """
@@ -111,10 +113,22 @@ def reconstruction_meshes(res=48, iters=300):
 
 
 def main():
+    import argparse
+
+    from _bench_results import KINDS, store, write_tables
+    from _bench_runs import add_output_options
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="only the first field case, no fit (a check)")
+    add_output_options(ap)
+    args = ap.parse_args()
+    if args.tables:
+        for p in write_tables(KINDS["bench_untangle"], args.results, args.doc):
+            print("wrote", p)
+        return 0
     import mi_flexicubes as mf
 
     mf.select_variant("llvm_ad_rgb")
-    from _bench_doc import write_section
     from _bench_doc import machine_info
 
     cases = [
@@ -126,34 +140,26 @@ def main():
         ("uniform 12^3", "uniform", 12, 0.6, False, False),
         ("binary 12^3", "binary", 12, 0.6, True, False),
     ]
+    if args.quick:
+        cases = cases[:1]
     rows = []
     for name, kind, res, sd, training, weighted in cases:
         a = measure(field_meshes(kind, res, sd, training, weighted), 1.0 / res * 2)
         rows.append((name, f"{sd}", "training" if training else "inference", a))
         print(rows[-1], flush=True)
-    a = measure(reconstruction_meshes(), 2.0 / 48)
-    rows.append(("spot.obj fit, 48^3, 300 iterations (both modes)", "optimised", "both", a))
-    print(rows[-1], flush=True)
-    lines = [f"| {n} | {sd} | {mode} | {a['n']} | {a['before']} | {a['smooth']} | {a['after']} | {a['near']} | "
-             f"{a['steiner']} | {a['edge']:.2f} | {a['seconds']:.1f} |" for n, sd, mode, a in rows]
-    write_section("tets-untangle", "\n".join([
-        "## Repairing deformed tets (`untangle()`)",
-        "",
-        f"Written by `scripts/bench_untangle.py` ({time.strftime('%Y-%m-%d')}). Machine: {machine_info()}. "
-        "12 fields per row (unions of spheres, uniform and binary random signs), raw deformation drawn with "
-        "standard deviation `sd` (FlexiCubes bounds it to half a cell with a tanh); `vertices moved` is "
-        "`untangle(flips=False, steiner=False)` (smoothing and per-vertex placement only), `untangle()` the full "
-        "repair (also 3-2/4-4 flips and edge splits; `mi_flexicubes/untangle.py`). Every repaired mesh was checked: bounded by exactly the surface, "
-        "no face in three tets, total volume unchanged. `at self-intersection`: remaining inverted tets within "
-        "0.3 cells of a place where the extracted surface intersects itself, where no positively oriented tet "
-        "mesh bounded by that surface exists.",
-        "",
-        "| fields | sd | mode | tets | inverted | vertices moved | after untangle() | of those at self-intersection | "
-        "Steiner points | longest edge (cells) | untangle() s (all meshes) |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
-        *lines,
-    ]))
+    if not args.quick:
+        a = measure(reconstruction_meshes(), 2.0 / 48)
+        rows.append(("spot.obj fit, 48^3, 300 iterations (both modes)", "optimised", "both", a))
+        print(rows[-1], flush=True)
+    day, machine = time.strftime("%Y-%m-%d"), machine_info()
+    store("untangle", [dict(date=day, machine=machine, fields=n, sd=sd, mode=mode, tets=a["n"], inverted=a["before"],
+                            vertices_moved=a["smooth"], after_untangle=a["after"], at_self_intersection=a["near"],
+                            steiner_points=a["steiner"], longest_edge_cells=a["edge"], untangle_s=a["seconds"])
+                       for n, sd, mode, a in rows], ["date", "fields", "sd", "mode"], args.results)
+    for p in write_tables(KINDS["bench_untangle"], args.results, args.doc):
+        print("wrote", p)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

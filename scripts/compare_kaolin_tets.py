@@ -6,12 +6,15 @@ same field (inference mode, kaolin's `tet_infer` and ours with the fixture's
 weights and deformation, as extracted and after `untangle()`; and plain, ours only) are measured: share of
 negatively oriented tets, total signed and absolute volume against the volume
 the surface encloses, boundary triangles against surface triangles, and the
-longest tet edge in cells. Writes a section of docs/benchmarks.md.
+longest tet edge in cells. Writes rows of docs/results/kaolin_tets.csv and
+the `tets` section of docs/benchmarks.md generated from it (``--tables``:
+from the CSV alone).
 """
 
 import glob
 import os
 import sys
+import time
 
 import numpy as np
 
@@ -32,11 +35,21 @@ def measure(v, T, surf_v, surf_f, cell):
 
 
 def main():
+    import argparse
+
+    from _bench_results import KINDS, store, write_tables
+    from _bench_runs import add_output_options
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_output_options(ap)
+    args = ap.parse_args()
+    if args.tables:
+        for p in write_tables(KINDS["compare_kaolin_tets"], args.results, args.doc):
+            print("wrote", p)
+        return 0
     import mi_flexicubes as mf
 
     mf.select_variant("llvm_ad_rgb")
-    from _bench_doc import write_section
-
     rows = []
     for path in sorted(glob.glob(os.path.join(ROOT, "tests", "data", "kaolin", "kaolin_seed*.npz"))):
         d = np.load(path)
@@ -58,31 +71,20 @@ def main():
         from _bench_tets import near_self_intersection
 
         bad = np.nonzero(tu.signed_volumes().numpy() <= 0)[0]
-        u["note"] = f"{len(bad)} inverted, {near_self_intersection(tu, bad, 1.0 / R)} of them at a self-intersection"
         plain = fc.extract(a["sdf"], tetmesh=True, untangle=False)
         p = measure(*plain.numpy(), *plain.surface.numpy(), 1.0 / R)
         for who, m in (("kaolin tet_infer", k), ("ours, same weights", o), ("ours, same weights, untangle()", u),
                        ("ours, plain", p)):
-            rows.append(f"| {name} | {who} | {m['tets']} | {100 * m['neg']:.1f} | {m['zero']} | {m['vol']:.4f} | "
-                        f"{m['absvol']:.4f} | {m['bnd']:.2f} | {m['edge']:.2f} | {m.get('note', '')} |")
-    text = "\n".join([
-        "## Tetrahedral meshes against kaolin's",
-        "",
-        "Written by `scripts/compare_kaolin_tets.py` on the kaolin fixtures (inference mode). Volumes are relative "
-        "to the volume the surface encloses; boundary = boundary triangles of the tet mesh / surface triangles "
-        "(1.00: bounded by exactly the surface). `untangle()` repairs the tets that the fixtures' strong "
-        "deformation inverted (smoothing, flips, edge splits; `docs/tetmesh.md`); `remaining`: its inverted tets, "
-        "and how many lie within 0.3 cells of a self-intersection of the extracted surface (where no positive "
-        "tet mesh bounded by it exists). See `docs/tetmesh.md`.",
-        "",
-        "| field | mesh | tets | negative % | zero-volume | volume | abs. volume | boundary / surface | longest edge (cells) "
-        "| remaining |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-        *rows,
-    ])
-    write_section("tets", text)
-    print(text)
+            n_bad, n_near = (len(bad), near_self_intersection(tu, bad, 1.0 / R)) if m is u else (None, None)
+            rows.append(dict(date=time.strftime("%Y-%m-%d"), field=name, mesh=who, tets=m["tets"],
+                             negative_pct=100 * m["neg"], zero_volume=m["zero"], volume=m["vol"],
+                             abs_volume=m["absvol"], boundary_over_surface=m["bnd"], longest_edge_cells=m["edge"],
+                             inverted_remaining=n_bad, at_self_intersection=n_near))
+    store("kaolin_tets", rows, ["date", "field", "mesh"], args.results)
+    for p in write_tables(KINDS["compare_kaolin_tets"], args.results, args.doc):
+        print("wrote", p)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
