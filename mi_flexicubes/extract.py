@@ -11,7 +11,8 @@ Pipeline (``N`` grid cubes, ``S`` surface cubes, ``V`` dual vertices, ``Q`` quad
    all cubes; one scatter writes a cube -> surface-cube map for the ``S`` cubes.
 2. *Ambiguity* (``S`` lanes): a flagged configuration (C16/C19, see
    :mod:`mi_flexicubes.tables`) whose neighbour across its ambiguous face is
-   flagged too is replaced by its complement ``255 - case``.
+   flagged too is replaced by its complement ``255 - case``. Steps 1-2 are
+   :class:`SurfaceCubes`, which the octree's leaves use as well.
 3. *Dual vertices* (``V`` lanes, numbered by an exclusive prefix sum of the
    per-cube counts in cube order). Dual vertex ``v`` of cube ``q`` owns edges
    ``E_v``; with activated weights :math:`\alpha` (corners), :math:`\beta`
@@ -82,6 +83,87 @@ def vertex_coords(grid, vid):
     ix = vid % nx
     t = vid // nx
     return ix, t % ny, t // ny
+
+
+class SurfaceCubes:
+    r"""The surface cubes of one extraction and the numbering of their dual
+    vertices (steps 1-2 of the pipeline), for any complex of cubes: the
+    uniform grid (:func:`extract_surface`) and the octree's leaves
+    (:mod:`mi_flexicubes.octree`), which differ only in how a cube finds its
+    corners and its neighbour across a face.
+
+    ``SurfaceCubes(sdf, corners)`` (``sdf``: detached Float per vertex;
+    ``corners``: the 8 corner vertex ids of every cube, UInt32 arrays of
+    width N in the order of :data:`tables.CORNER_OFFSETS`):
+
+    * ``case`` (N): :math:`\sum_c [s_c < 0]\, 2^c` (8 gathers);
+    * ``surf`` (S): the cubes with ``0 < case < 255`` (``dr.compress``), and
+      per surface cube ``case_s``, ``flag`` (a C16/C19 configuration) and
+      ``face`` (``2 axis + side`` of its ambiguous face; 0 where not flagged).
+
+    Then :meth:`flagged_across` (the complement rule), :meth:`number` (the
+    configuration used, vertex counts, their prefix sum, the cube map),
+    :meth:`dual_slots` and :meth:`weights`.
+    """
+
+    def __init__(self, sdf, corners):
+        UInt32 = mi.UInt32
+        case = UInt32(0)
+        for c in range(8):
+            case |= dr.select(dr.gather(mi.Float, sdf, corners[c]) < 0, UInt32(1 << c), UInt32(0))
+        dr.eval(case)
+        self.n_cubes = dr.width(case)
+        self.case = case
+        self.surf = dr.compress((case != 0) & (case != 255))
+        self.n_surf = dr.width(self.surf)
+        if self.n_surf == 0:
+            return
+        self.case_s = dr.gather(UInt32, case, self.surf)
+        amb = dr.gather(UInt32, device_tables()["amb"], self.case_s)
+        self.flag = amb != 0
+        self.face = dr.select(self.flag, amb - 1, 0)
+
+    def flagged_across(self, neighbour, exists):
+        """Bool (S): flagged cubes whose neighbour ``neighbour`` (cube index, S)
+        across their ambiguous face exists (``exists``) and is flagged too;
+        both use their complement ``255 - case`` (paper section 4.2)."""
+        active = self.flag & exists
+        ncase = dr.gather(mi.UInt32, self.case, neighbour, active)
+        return active & (dr.gather(mi.UInt32, device_tables()["amb"], ncase, active) != 0)
+
+    def number(self, invert, unmapped=None):
+        """Fix the configurations: ``invert`` (Bool, S) the cubes that use
+        their complement. Sets ``invert``, ``case_r = 255 - case_s`` there,
+        ``nv`` (dual vertices per surface cube), ``vbase`` (their exclusive
+        prefix sum: the first dual vertex of each) and ``cube_to_surf`` (N:
+        each surface cube's index, one scatter; other entries ``unmapped``,
+        left unwritten where None). Releases ``case`` (as large as the
+        complex) before the map is written: read it first."""
+        UInt32 = mi.UInt32
+        self.invert = invert
+        self.case_r = dr.select(invert, 255 - self.case_s, self.case_s)
+        self.nv = dr.gather(UInt32, device_tables()["nv"], self.case_r)
+        self.vbase = dr.prefix_sum(self.nv)
+        dr.eval(self.case_s, self.case_r, self.nv, self.vbase)
+        self.case = None
+        if unmapped is None:
+            self.cube_to_surf = dr.empty(UInt32, self.n_cubes)
+        else:
+            self.cube_to_surf = dr.full(UInt32, unmapped, self.n_cubes)
+        dr.scatter(self.cube_to_surf, dr.arange(UInt32, self.n_surf), self.surf)
+
+    def dual_slots(self):
+        """``(s_of, k_of)`` per dual vertex (V lanes, in :attr:`vbase`'s
+        order): its surface cube and which of the cube's vertices it is (the
+        slots ``4 s + k``, ``k < nv``, compressed)."""
+        slot = dr.arange(mi.UInt32, 4 * self.n_surf)
+        dv = dr.compress((slot & 3) < dr.gather(mi.UInt32, self.nv, slot >> 2))
+        return dv >> 2, dv & 3
+
+    def weights(self, inp):
+        """``(alpha_s, beta_s, gamma_s)``: the raw weights of ``inp`` copied
+        per surface cube (:func:`.kernels.compact`; None stays None)."""
+        return tuple(compact(inp[name], k, self.surf) for name, k in (("alpha", 8), ("beta", 12), ("gamma", 1)))
 
 
 def _activate_weight(x, weight_scale):
@@ -259,7 +341,7 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
         per output vertex) and ``n_dual`` (V).
     """
     T = device_tables()
-    UInt32, Float = mi.UInt32, mi.Float
+    UInt32 = mi.UInt32
     nf = inp["n_features"]
     ws = inp["weight_scale"]
     rx, ry, rz = grid.res
@@ -268,58 +350,38 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
     timer = _Timer(timings)
 
     # 1. Dense pass: the configuration of every cube, then the surface cubes.
-    sdf_d = dr.detach(inp["sdf"])
-    cube = dr.arange(UInt32, n_cubes)
-    ix, iy, iz, v0 = cube_corner0(grid, cube)
-    case = UInt32(0)
-    for c in range(8):
-        ox, oy, oz = (int(o) for o in tables.CORNER_OFFSETS[c])
-        sc = dr.gather(Float, sdf_d, v0 + (ox * sx + oy * sy + oz * sz))
-        case |= dr.select(sc < 0, UInt32(1 << c), UInt32(0))
-    dr.eval(case)
-    surf = dr.compress((case != 0) & (case != 255))
-    n_surf = dr.width(surf)
+    v0 = cube_corner0(grid, dr.arange(UInt32, n_cubes))[3]
+    corners = [v0 + sum(int(o) * st for o, st in zip(tables.CORNER_OFFSETS[c], (sx, sy, sz)))
+               for c in range(8)]
+    cubes = SurfaceCubes(dr.detach(inp["sdf"]), corners)
+    n_surf = cubes.n_surf
     timer.mark("dense")
     if n_surf == 0:
         return _empty(nf)
 
     # 2. Ambiguous faces shared by two flagged cubes: invert both.
-    case_s = dr.gather(UInt32, case, surf)
+    surf, case_s = cubes.surf, cubes.case_s
     sx_, sy_, sz_ = _cube_coords(grid, surf)
-    amb = dr.gather(UInt32, T["amb"], case_s)
-    flag = amb != 0
-    face = amb - 1
-    axis, side = face >> 1, face & 1
+    axis, side = cubes.face >> 1, cubes.face & 1
     coord = sel3(axis, sx_, sy_, sz_)
     extent = sel3(axis, UInt32(rx), UInt32(ry), UInt32(rz))
     cstride = sel3(axis, UInt32(1), UInt32(rx), UInt32(rx * ry))
     in_range = dr.select(side == 1, coord + 1 < extent, coord >= 1)
-    active = flag & in_range
     neighbour = dr.select(side == 1, surf + cstride, surf - cstride)
-    ncase = dr.gather(UInt32, case, neighbour, active)
-    invert = active & (dr.gather(UInt32, T["amb"], ncase, active) != 0)
-    case_r = dr.select(invert, 255 - case_s, case_s)
-    nv = dr.gather(UInt32, T["nv"], case_r)
-    vbase = dr.prefix_sum(nv)
-    dr.eval(case_s, case_r, nv, vbase)
     if keep is not None:
-        keep.update(case=case, surf=surf, case_s=case_s, case_r=case_r, invert=invert, vbase=vbase)
-    del case
-    cube_to_surf = dr.empty(UInt32, n_cubes)
-    dr.scatter(cube_to_surf, dr.arange(UInt32, n_surf), surf)
+        keep.update(case=cubes.case)
+    cubes.number(cubes.flagged_across(neighbour, in_range))
+    case_r, vbase, cube_to_surf = cubes.case_r, cubes.vbase, cubes.cube_to_surf
     if keep is not None:
-        keep.update(cube_to_surf=cube_to_surf)
+        keep.update(surf=surf, case_s=case_s, case_r=case_r, invert=cubes.invert, vbase=vbase,
+                    cube_to_surf=cube_to_surf)
     # per-surface-cube copies of the weights (gradients written densely in one pass)
-    alpha_s, beta_s, gamma_s = (compact(inp[name], k, surf)
-                                for name, k in (("alpha", 8), ("beta", 12), ("gamma", 1)))
+    alpha_s, beta_s, gamma_s = cubes.weights(inp)
     timer.mark("surface", cube_to_surf)
 
     # 3. Dual vertices: slot 4 s + k for dual vertex k of surface cube s.
-    slot = dr.arange(UInt32, 4 * n_surf)
-    dv = dr.compress((slot & 3) < dr.gather(UInt32, nv, slot >> 2))
-    n_dual = dr.width(dv)
-    s_of = dv >> 2
-    k_of = dv & 3
+    s_of, k_of = cubes.dual_slots()
+    n_dual = dr.width(s_of)
     dcube = dr.gather(UInt32, surf, s_of)
     dcase = dr.gather(UInt32, case_r, s_of)
     cor = Corners.of_grid(grid, inp, dcube, s_of, alpha_s)

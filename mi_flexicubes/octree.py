@@ -74,8 +74,8 @@ import mitsuba as mi
 import numpy as np
 
 from . import tables
-from .extract import Corners, device_tables, dual_vertices, orient_quads, triangulate
-from .kernels import compact, per_variant
+from .extract import Corners, SurfaceCubes, device_tables, dual_vertices, orient_quads, triangulate
+from .kernels import per_variant
 from .flexicubes import require_ad_variant
 from .inputs import extraction_inputs
 from .mesh import FlexiCubesMesh
@@ -774,17 +774,11 @@ def _extract(tree: Octree, inp: dict, training: bool, stats, grad_func=None, qef
     s_eff, p_eff = tree.constrained(inp["sdf"], inp["deform"])
     dr.eval(s_eff, p_eff)
     s_d = dr.detach(s_eff)
-    case = U(0)
-    for c in range(8):
-        case |= dr.select(dr.gather(Float, s_d, D["corners"][c]) < 0, U(1 << c), U(0))
-    surf = dr.compress((case != 0) & (case != 255))
-    n_surf = dr.width(surf)
+    cubes = SurfaceCubes(s_d, D["corners"])
+    n_surf = cubes.n_surf
     if n_surf == 0 or D["rows"] is None:
         return _empty(inp["n_features"])
-    case_s = dr.gather(U, case, surf)
-    amb = dr.gather(U, T["amb"], case_s)
-    flag = amb != 0
-    face = dr.select(flag, amb - 1, 0)
+    surf, case, flag, face = cubes.surf, cubes.case, cubes.flag, cubes.face
     nb = U(_NONE)
     for f in range(6):
         nb = dr.select(face == f, dr.gather(U, D["nb"][f], surf), nb)
@@ -796,9 +790,7 @@ def _extract(tree: Octree, inp: dict, training: bool, stats, grad_func=None, qef
     # both patches would span both segments: the coarse leaf then inverts
     # with the first such finer leaf ("chosen"), which joins the two inside
     # regions across its sub-face as the inverted coarse table does.
-    same = flag & (nb < _FINER)
-    ncase = dr.gather(U, case, nb, same)
-    invert = same & (dr.gather(U, T["amb"], ncase, same) != 0)
+    invert = cubes.flagged_across(nb, nb < _FINER)
     toward_finer = flag & (nb == _FINER)
     # all four edge midpoints of that face inside: its centre was constrained
     # inside, joining them; the coarse leaf inverts and nothing is paired
@@ -827,19 +819,13 @@ def _extract(tree: Octree, inp: dict, training: bool, stats, grad_func=None, qef
     chosen = dr.zeros(U, tree.n_leaves)
     dr.scatter(chosen, U(1), chosen_leaf, paired)
     invert |= dr.gather(U, chosen, surf) == 1
-    case_r = dr.select(invert, 255 - case_s, case_s)
-    nvc = dr.gather(U, T["nv"], case_r)
-    vbase = dr.prefix_sum(nvc)
-    leaf_to_surf = dr.full(U, _NONE, tree.n_leaves)
-    dr.scatter(leaf_to_surf, dr.arange(U, n_surf), surf)
-    alpha_s, beta_s, gamma_s = (compact(inp[name], k, surf)
-                                for name, k in (("alpha", 8), ("beta", 12), ("gamma", 1)))
+    cubes.number(invert, unmapped=_NONE)
+    case_r, vbase, leaf_to_surf = cubes.case_r, cubes.vbase, cubes.cube_to_surf
+    alpha_s, beta_s, gamma_s = cubes.weights(inp)
 
     # dual vertices
-    slot = dr.arange(U, 4 * n_surf)
-    dv = dr.compress((slot & 3) < dr.gather(U, nvc, slot >> 2))
-    n_dual = dr.width(dv)
-    s_of, k_of = dv >> 2, dv & 3
+    s_of, k_of = cubes.dual_slots()
+    n_dual = dr.width(s_of)
     dleaf = dr.gather(U, surf, s_of)
     vids = [dr.gather(U, D["corners"][c], dleaf) for c in range(8)]
     pos = [_gather3(p_eff, i) for i in vids]
