@@ -90,6 +90,7 @@ import numpy as np
 
 from .flexicubes import FlexiCubes
 from .grid import check_memory
+from .kernels import per_variant
 from .mesh import FlexiCubesMesh
 from .octree import Octree
 
@@ -343,155 +344,150 @@ def _check_has_surface(sdf: np.ndarray, res, init: str) -> None:
                      f"grid (every grid vertex is {where}); use a finer resolution or another init")
 
 
-_CLASSES: dict = {}
-
-
+@per_variant
 def shape_class():
     """The ``FlexiCubesShape`` class for the active variant (a ``mi.Mesh``
     subclass; Mitsuba's classes differ per variant)."""
-    v = mi.variant()
-    if v not in _CLASSES:
-        class FlexiCubesShape(mi.Mesh):
-            """A ``mi.Mesh`` driven by FlexiCubes parameters (see the module docstring)."""
+    class FlexiCubesShape(mi.Mesh):
+        """A ``mi.Mesh`` driven by FlexiCubes parameters (see the module docstring)."""
 
-            def __init__(self, props: mi.Properties):
-                unknown = [k for k in props.keys() if k not in PROPERTIES and not k.startswith("_")
-                           and k not in ("to_world", "id") and not isinstance(props.get(k), mi.Object)]
-                if unknown:
-                    raise ValueError(f"{unknown[0]}: not a property of the flexicubes shape "
-                                     f"(expected {', '.join(PROPERTIES)})")
-                res = _integer(props, "resolution", 32, 1)
-                lo = _point(props, "bbox_min", (-1.0, -1.0, -1.0))
-                hi = _point(props, "bbox_max", (1.0, 1.0, 1.0))
-                init = props.get("init", "sphere") if "init" in props else "sphere"
-                if not isinstance(init, str):
-                    raise ValueError(f"init: expected a string (<string name=\"init\" value=\"sphere\"/>), "
-                                     f"got {type(init).__name__} {init!r}")
-                self.training = _boolean(props, "training", True)
-                capacity = _integer(props, "capacity", 0, 0)
-                self.fc = FlexiCubes(res, bbox=(lo, hi))
-                check_memory(self.fc, training=True, optimizer=False)  # before allocating anything
-                s0 = initial_sdf(self.fc, init)
-                _check_has_surface(s0, self.fc.resolution, init)
-                super().__init__(props.id() or "flexicubes", 3, 1, props, False, False)
-                nc = self.fc.n_cubes
-                self.sdf = mi.Float(s0)
-                self.alpha = dr.zeros(mi.Float, 8 * nc)
-                self.beta = dr.zeros(mi.Float, 12 * nc)
-                self.gamma = dr.zeros(mi.Float, nc)
-                self.deform = dr.zeros(mi.Float, 3 * self.fc.n_vertices)
-                self.adapter = MeshAdapter(self, capacity)
-                #: the last extraction (detached: for inspection and outputs)
-                self.result = None
-                self._link = None
-                #: the current outputs (buffer, l_dev) of :class:`_ExtractOp`, or None
-                self.armed = None
-                #: the adaptive octree once refined (None: the uniform grid)
-                self.octree = None
-                self._uniform_tree = None  # cells() of the grid, built when asked
+        def __init__(self, props: mi.Properties):
+            unknown = [k for k in props.keys() if k not in PROPERTIES and not k.startswith("_")
+                       and k not in ("to_world", "id") and not isinstance(props.get(k), mi.Object)]
+            if unknown:
+                raise ValueError(f"{unknown[0]}: not a property of the flexicubes shape "
+                                 f"(expected {', '.join(PROPERTIES)})")
+            res = _integer(props, "resolution", 32, 1)
+            lo = _point(props, "bbox_min", (-1.0, -1.0, -1.0))
+            hi = _point(props, "bbox_max", (1.0, 1.0, 1.0))
+            init = props.get("init", "sphere") if "init" in props else "sphere"
+            if not isinstance(init, str):
+                raise ValueError(f"init: expected a string (<string name=\"init\" value=\"sphere\"/>), "
+                                 f"got {type(init).__name__} {init!r}")
+            self.training = _boolean(props, "training", True)
+            capacity = _integer(props, "capacity", 0, 0)
+            self.fc = FlexiCubes(res, bbox=(lo, hi))
+            check_memory(self.fc, training=True, optimizer=False)  # before allocating anything
+            s0 = initial_sdf(self.fc, init)
+            _check_has_surface(s0, self.fc.resolution, init)
+            super().__init__(props.id() or "flexicubes", 3, 1, props, False, False)
+            nc = self.fc.n_cubes
+            self.sdf = mi.Float(s0)
+            self.alpha = dr.zeros(mi.Float, 8 * nc)
+            self.beta = dr.zeros(mi.Float, 12 * nc)
+            self.gamma = dr.zeros(mi.Float, nc)
+            self.deform = dr.zeros(mi.Float, 3 * self.fc.n_vertices)
+            self.adapter = MeshAdapter(self, capacity)
+            #: the last extraction (detached: for inspection and outputs)
+            self.result = None
+            self._link = None
+            #: the current outputs (buffer, l_dev) of :class:`_ExtractOp`, or None
+            self.armed = None
+            #: the adaptive octree once refined (None: the uniform grid)
+            self.octree = None
+            self._uniform_tree = None  # cells() of the grid, built when asked
+            self.extract()
+
+        def extract(self, training: bool | None = None, sdf=None):
+            """Re-extract the surface from the current parameters and write
+            it (from ``sdf`` instead of the shape's own SDF where given;
+            the shape's parameters stay as they are). Returns the detached
+            :class:`~mi_flexicubes.mesh.FlexiCubesMesh`."""
+            training = self.training if training is None else training
+            cells = self.fc if self.octree is None else self.octree
+            params = {k: getattr(self, k) for k in PARAMS}
+            if sdf is not None:
+                params["sdf"] = sdf
+            attached = [k for k, v in params.items() if dr.grad_enabled(v)]
+            private = {}
+            for k in attached:
+                private[k] = dr.detach(params[k])
+                dr.enable_grad(private[k])
+            inputs = {k: private.get(k, dr.detach(v)) for k, v in params.items()}
+            with dr.resume_grad(when=bool(attached)):
+                res = cells.extract(inputs["sdf"], alpha=inputs["alpha"], beta=inputs["beta"],
+                                    gamma=inputs["gamma"], deform=inputs["deform"], training=training)
+                flat = self.adapter.padded(res.vertices)
+            self.result = _detached_mesh(res)
+            self._link = self.armed = None
+            buffer = dr.detach(flat)
+            if attached:
+                self._link = _Link(self, params, private, flat, res.l_dev)
+                buffer = self._link.arm(write=False)
+            # written attached: the mesh builds what its silhouette
+            # sampling needs (prb_projective) only for a buffer with gradients
+            self.adapter.write(buffer, res.faces, res.num_vertices)
+            return self.result
+
+        @property
+        def l_dev(self) -> mi.Float:
+            """L_dev of each dual vertex of the last extraction,
+            differentiable in the parameters (see "Gradients")."""
+            return self.result.l_dev if self.armed is None else self.armed[1]
+
+        def vertex_buffer(self) -> mi.Float:
+            """The mesh's flat, padded vertex buffer, differentiable in
+            the parameters (the one the renders use)."""
+            return self.adapter.padded(self.result.vertices) if self.armed is None else self.armed[0]
+
+        def differentiable_vertices(self) -> mi.Point3f:
+            """The last extraction's vertices, differentiable in the parameters."""
+            buf = self.vertex_buffer()
+            i = dr.arange(mi.UInt32, self.result.num_vertices) * 3
+            return mi.Point3f(*[dr.gather(mi.Float, buf, i + a, mode=dr.ReduceMode.Local)
+                                for a in range(3)])
+
+        def cells(self):
+            """The shape's cells as an :class:`~mi_flexicubes.octree.Octree`
+            (for the uniform grid, the unrefined octree with the same numbering)."""
+            if self.octree is not None:
+                return self.octree
+            if self._uniform_tree is None:
+                g = self.fc.grid
+                self._uniform_tree = Octree.uniform(g.res, (tuple(g.bbox_min), tuple(g.bbox_max)))
+            return self._uniform_tree
+
+        def refine(self, mask):
+            """Split the leaves (cubes) where ``mask`` holds, carry the
+            parameters over (:meth:`Octree.transfer`) and re-extract. The
+            parameters change size: traverse the scene again afterwards."""
+            old = self.cells()
+            new, parent = old.refine(np.asarray(mask, bool))
+            out = new.transfer(old, parent, self.sdf, alpha=self.alpha, beta=self.beta,
+                               gamma=self.gamma, deform=self.deform)
+            self.set_octree(new, **out)
+            return new
+
+        def set_octree(self, tree, sdf, alpha=None, beta=None, gamma=None, deform=None):
+            """Use octree ``tree`` with the given parameters (zeros where None)."""
+            self.octree = tree
+            self.sdf = mi.Float(sdf)
+            self.alpha = dr.zeros(mi.Float, 8 * tree.n_leaves) if alpha is None else mi.Float(alpha)
+            self.beta = dr.zeros(mi.Float, 12 * tree.n_leaves) if beta is None else mi.Float(beta)
+            self.gamma = dr.zeros(mi.Float, tree.n_leaves) if gamma is None else mi.Float(gamma)
+            self.deform = dr.zeros(mi.Float, 3 * tree.n_vertices) if deform is None else mi.Float(deform)
+            self.extract()
+
+        def traverse(self, cb):
+            super().traverse(cb)
+            for name in PARAMS:
+                cb.put(name, getattr(self, name), mi.ParamFlags.Differentiable)
+
+        def parameters_changed(self, keys):
+            if not keys or any(k in PARAMS for k in keys):
                 self.extract()
+            elif set(keys) == {"vertex_positions"} and self._link is not None:
+                # the buffer was re-armed by a backward pass: same values
+                return
+            else:
+                super().parameters_changed(keys)
 
-            def extract(self, training: bool | None = None, sdf=None):
-                """Re-extract the surface from the current parameters and write
-                it (from ``sdf`` instead of the shape's own SDF where given;
-                the shape's parameters stay as they are). Returns the detached
-                :class:`~mi_flexicubes.mesh.FlexiCubesMesh`."""
-                training = self.training if training is None else training
-                cells = self.fc if self.octree is None else self.octree
-                params = {k: getattr(self, k) for k in PARAMS}
-                if sdf is not None:
-                    params["sdf"] = sdf
-                attached = [k for k, v in params.items() if dr.grad_enabled(v)]
-                private = {}
-                for k in attached:
-                    private[k] = dr.detach(params[k])
-                    dr.enable_grad(private[k])
-                inputs = {k: private.get(k, dr.detach(v)) for k, v in params.items()}
-                with dr.resume_grad(when=bool(attached)):
-                    res = cells.extract(inputs["sdf"], alpha=inputs["alpha"], beta=inputs["beta"],
-                                        gamma=inputs["gamma"], deform=inputs["deform"], training=training)
-                    flat = self.adapter.padded(res.vertices)
-                self.result = _detached_mesh(res)
-                self._link = self.armed = None
-                buffer = dr.detach(flat)
-                if attached:
-                    self._link = _Link(self, params, private, flat, res.l_dev)
-                    buffer = self._link.arm(write=False)
-                # written attached: the mesh builds what its silhouette
-                # sampling needs (prb_projective) only for a buffer with gradients
-                self.adapter.write(buffer, res.faces, res.num_vertices)
-                return self.result
+        def to_string(self):
+            leaves = "" if self.octree is None else f", octree leaves={self.octree.n_leaves}"
+            return (f"FlexiCubesShape[resolution={self.fc.resolution}{leaves}, "
+                    f"vertices={self.adapter.vertex_count}]")
 
-            @property
-            def l_dev(self) -> mi.Float:
-                """L_dev of each dual vertex of the last extraction,
-                differentiable in the parameters (see "Gradients")."""
-                return self.result.l_dev if self.armed is None else self.armed[1]
-
-            def vertex_buffer(self) -> mi.Float:
-                """The mesh's flat, padded vertex buffer, differentiable in
-                the parameters (the one the renders use)."""
-                return self.adapter.padded(self.result.vertices) if self.armed is None else self.armed[0]
-
-            def differentiable_vertices(self) -> mi.Point3f:
-                """The last extraction's vertices, differentiable in the parameters."""
-                buf = self.vertex_buffer()
-                i = dr.arange(mi.UInt32, self.result.num_vertices) * 3
-                return mi.Point3f(*[dr.gather(mi.Float, buf, i + a, mode=dr.ReduceMode.Local)
-                                    for a in range(3)])
-
-            def cells(self):
-                """The shape's cells as an :class:`~mi_flexicubes.octree.Octree`
-                (for the uniform grid, the unrefined octree with the same numbering)."""
-                if self.octree is not None:
-                    return self.octree
-                if self._uniform_tree is None:
-                    g = self.fc.grid
-                    self._uniform_tree = Octree.uniform(g.res, (tuple(g.bbox_min), tuple(g.bbox_max)))
-                return self._uniform_tree
-
-            def refine(self, mask):
-                """Split the leaves (cubes) where ``mask`` holds, carry the
-                parameters over (:meth:`Octree.transfer`) and re-extract. The
-                parameters change size: traverse the scene again afterwards."""
-                old = self.cells()
-                new, parent = old.refine(np.asarray(mask, bool))
-                out = new.transfer(old, parent, self.sdf, alpha=self.alpha, beta=self.beta,
-                                   gamma=self.gamma, deform=self.deform)
-                self.set_octree(new, **out)
-                return new
-
-            def set_octree(self, tree, sdf, alpha=None, beta=None, gamma=None, deform=None):
-                """Use octree ``tree`` with the given parameters (zeros where None)."""
-                self.octree = tree
-                self.sdf = mi.Float(sdf)
-                self.alpha = dr.zeros(mi.Float, 8 * tree.n_leaves) if alpha is None else mi.Float(alpha)
-                self.beta = dr.zeros(mi.Float, 12 * tree.n_leaves) if beta is None else mi.Float(beta)
-                self.gamma = dr.zeros(mi.Float, tree.n_leaves) if gamma is None else mi.Float(gamma)
-                self.deform = dr.zeros(mi.Float, 3 * tree.n_vertices) if deform is None else mi.Float(deform)
-                self.extract()
-
-            def traverse(self, cb):
-                super().traverse(cb)
-                for name in PARAMS:
-                    cb.put(name, getattr(self, name), mi.ParamFlags.Differentiable)
-
-            def parameters_changed(self, keys):
-                if not keys or any(k in PARAMS for k in keys):
-                    self.extract()
-                elif set(keys) == {"vertex_positions"} and self._link is not None:
-                    # the buffer was re-armed by a backward pass: same values
-                    return
-                else:
-                    super().parameters_changed(keys)
-
-            def to_string(self):
-                leaves = "" if self.octree is None else f", octree leaves={self.octree.n_leaves}"
-                return (f"FlexiCubesShape[resolution={self.fc.resolution}{leaves}, "
-                        f"vertices={self.adapter.vertex_count}]")
-
-        _CLASSES[v] = FlexiCubesShape
-    return _CLASSES[v]
+    return FlexiCubesShape
 
 
 def is_jit_ad_variant(variant: str | None) -> bool:
