@@ -99,7 +99,9 @@ class SurfaceCubes:
     * ``case`` (N): :math:`\sum_c [s_c < 0]\, 2^c` (8 gathers);
     * ``surf`` (S): the cubes with ``0 < case < 255`` (``dr.compress``), and
       per surface cube ``case_s``, ``flag`` (a C16/C19 configuration) and
-      ``face`` (``2 axis + side`` of its ambiguous face; 0 where not flagged).
+      ``face`` (``2 axis + side`` of its ambiguous face; 0 where not flagged);
+      with no surface cube (``n_surf == 0``) only ``case``, ``surf`` and
+      ``n_surf`` are set.
 
     Then :meth:`flagged_across` (the complement rule), :meth:`number` (the
     configuration used, vertex counts, their prefix sum, the cube map),
