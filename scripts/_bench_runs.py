@@ -13,21 +13,24 @@ import sys
 
 import numpy as np
 
-from _bench_meshes import SHARED, mesh_path
+from _bench_meshes import SHARED, THIN, mesh_path
+
 
 def mesh_names(names=None) -> list[str]:
-    """``names``, else every mesh of the shared folder; the bundled Spot with
-    a message where that folder is absent."""
+    """``names``, else every mesh of the shared folder and the thin shapes
+    (``_bench_meshes.THIN``); the bundled Spot and the thin shapes, with a
+    message, where that folder is absent."""
     if names:
-        missing = [n for n in names if not os.path.isfile(mesh_path(n))]
+        missing = [n for n in names if n not in THIN and not os.path.isfile(mesh_path(n))]
         if missing:
             where = SHARED if os.path.isdir(SHARED) else f"{SHARED} (absent here: only the bundled spot)"
             sys.exit(f"--meshes: expected meshes of {where}, got {', '.join(missing)}")
         return list(names)
     if os.path.isdir(SHARED):
-        return sorted(os.path.splitext(f)[0] for f in os.listdir(SHARED) if f.endswith(".obj"))
-    print(f"{SHARED} not found (the shared benchmark meshes): measuring the bundled spot.obj only", flush=True)
-    return ["spot"]
+        return sorted(os.path.splitext(f)[0] for f in os.listdir(SHARED) if f.endswith(".obj")) + list(THIN)
+    print(f"{SHARED} not found (the shared benchmark meshes): measuring the bundled spot.obj and the thin "
+          f"shapes only", flush=True)
+    return ["spot", *THIN]
 
 
 def run_name(mesh, cfg) -> str:
