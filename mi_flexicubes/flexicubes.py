@@ -34,7 +34,9 @@ from __future__ import annotations
 
 import drjit as dr
 import mitsuba as mi
+import numpy as np
 
+from . import tables
 from .extract import extract_surface, grid_position, vertex_coords
 from .grid import Grid
 from .inputs import as_flat, extraction_inputs
@@ -104,6 +106,63 @@ class FlexiCubes:
         d = as_flat("deform", deform, g.n_vertices, 3, g.vertex_shape)
         idx = dr.arange(mi.UInt32, g.n_vertices)
         return grid_position(g, d, *vertex_coords(g, idx), idx)
+
+    # ---- fields on the cells (the interface :class:`~mi_flexicubes.octree.Octree` shares)
+    def constrained(self, sdf, deform=None):
+        """``(sdf, positions)`` of all vertices as the extraction sees them:
+        on the uniform grid no vertex is constrained, so ``sdf`` as given and
+        the (deformed) grid positions (lazy Dr.Jit arrays; as
+        :meth:`Octree.constrained <mi_flexicubes.octree.Octree.constrained>`)."""
+        g = self.grid
+        if deform is not None:
+            return sdf, self.deformed_vertices(deform)
+        idx = dr.arange(mi.UInt32, g.n_vertices)
+        return sdf, grid_position(g, None, *vertex_coords(g, idx), idx)
+
+    def edge_ends(self, values):
+        """Per-vertex ``values`` (a flat Float, one per vertex) at the two
+        ends of every grid edge: a list of ``(a, b, active)`` groups, one per
+        axis, ``a`` the values themselves and ``b`` those of each vertex's
+        neighbour along the axis (``active`` false where there is none). The
+        sign regulariser's edges (:func:`mi_flexicubes.recon.losses.sign_regularizer`)."""
+        g = self.grid
+        idx = dr.arange(mi.UInt32, g.n_vertices)
+        out = []
+        for axis, (coord, stride) in enumerate(zip(vertex_coords(g, idx), g.vertex_strides)):
+            valid = coord < g.res[axis]
+            out.append((values, dr.gather(mi.Float, values, idx + stride, valid), valid))
+        return out
+
+    def trilinear_weights(self, points):
+        """``(corners, weights)``: per point of ``points`` ((n, 3) array or a
+        ``mi.Point3f``, inside the box; clamped to it) the 8 vertex ids
+        (UInt32) of the cube that contains it and their trilinear weights
+        (Float), for ``sum_c weights[c] * sdf[corners[c]]``."""
+        g = self.grid
+        x = _points_numpy(points)
+        res = np.asarray(g.res, np.int64)
+        u = (x - g.bbox_min[None]) / g.cell[None]
+        i = np.clip(np.floor(u).astype(np.int64), 0, res[None] - 1)
+        t = np.clip(u - i, 0.0, 1.0)
+        strides = np.asarray(g.vertex_strides, np.int64)
+        o = tables.CORNER_OFFSETS  # (8, 3)
+        base = i @ strides
+        w = np.prod(np.where(o[None] == 1, t[:, None, :], 1.0 - t[:, None, :]), axis=2)
+        return ([mi.UInt32((base + o[c] @ strides).astype(np.uint32)) for c in range(8)],
+                [mi.Float(w[:, c].astype(np.float32)) for c in range(8)])
+
+    def interpolate(self, sdf, points) -> mi.Float:
+        """``sdf`` (one value per vertex) trilinearly interpolated at
+        ``points`` in the cube containing each (see :meth:`trilinear_weights`);
+        differentiable in ``sdf``."""
+        corners, weights = self.trilinear_weights(points)
+        return sum((w * dr.gather(mi.Float, sdf, c) for c, w in zip(corners, weights)), mi.Float(0))
+
+    def state(self) -> dict:
+        """What a checkpoint stores of the cells beyond the parameters: nothing
+        for the uniform grid (its resolution is the run's), as numpy arrays
+        (:meth:`Octree.state <mi_flexicubes.octree.Octree.state>` for the octree)."""
+        return {}
 
     def extract(self, sdf, *, alpha=None, beta=None, gamma=None, deform=None, features=None,
                 training: bool = False, grad_func=None, weight_scale: float = 0.99,
@@ -190,6 +249,13 @@ class FlexiCubes:
         if untangle and tm.num_inverted:
             tm = tm.untangle()
         return tm
+
+
+def _points_numpy(points) -> np.ndarray:
+    """(n, 3) float64 of an (n, 3) array or a ``mi.Point3f``."""
+    if dr.is_array_v(points) and dr.size_v(points) == 3:
+        return np.stack([np.asarray(points[a].numpy(), np.float64) for a in range(3)], 1)
+    return np.asarray(points, np.float64).reshape(-1, 3)
 
 
 def result_mesh(out: dict, with_features: bool) -> FlexiCubesMesh:

@@ -545,6 +545,41 @@ class Octree:
         return ([mi.UInt32(lc[:, c].astype(np.uint32)) for c in range(8)],
                 [mi.Float(w[:, c].astype(np.float32)) for c in range(8)])
 
+    # ---- the interface the uniform grid shares (:class:`~mi_flexicubes.FlexiCubes`)
+    def edge_ends(self, values):
+        """Per-vertex ``values`` (a flat Float; the constrained SDF, see
+        :meth:`constrained`) at the two ends of every interior minimal edge
+        (:attr:`edges`): one group ``[(a, b, active)]``, as
+        :meth:`FlexiCubes.edge_ends <mi_flexicubes.FlexiCubes.edge_ends>`."""
+        ea, eb = self.edges
+        return [(dr.gather(mi.Float, values, ea), dr.gather(mi.Float, values, eb), True)]
+
+    def interpolate(self, sdf, points) -> mi.Float:
+        """The constrained ``sdf`` (:meth:`constrained`: hanging vertices
+        interpolated) trilinearly interpolated at ``points`` ((n, 3)) in the
+        leaf containing each (:meth:`trilinear_weights`); differentiable in ``sdf``."""
+        s, _ = self.constrained(sdf)
+        corners, weights = self.trilinear_weights(points)
+        return sum((w * dr.gather(mi.Float, s, c) for c, w in zip(corners, weights)), mi.Float(0))
+
+    #: the checkpoint entries of :meth:`state`
+    STATE_KEYS = ("octree_levels", "octree_coords")
+
+    def state(self) -> dict:
+        """The leaves as numpy arrays (``octree_levels``, ``octree_coords``)
+        for a checkpoint; :meth:`from_state` builds the octree again."""
+        return {"octree_levels": self.levels, "octree_coords": self.coords}
+
+    @classmethod
+    def from_state(cls, state, root_res, bbox=((-1, -1, -1), (1, 1, 1))) -> "Octree | None":
+        """The octree of a :meth:`state` (a mapping holding its entries; others
+        ignored) over the root grid ``root_res`` and ``bbox``, or None where
+        ``state`` holds none (the uniform grid). ValueError for leaves that do
+        not tile the root grid."""
+        if cls.STATE_KEYS[0] not in state:
+            return None
+        return cls(root_res, bbox, np.asarray(state["octree_levels"]), np.asarray(state["octree_coords"]))
+
     # ---- extraction
     def extract(self, sdf, *, alpha=None, beta=None, gamma=None, deform=None, features=None,
                 training: bool = False, grad_func=None, weight_scale: float = 0.99,

@@ -69,6 +69,12 @@ use, since each pass re-arms them.
 (:mod:`mi_flexicubes.octree`) with the masked cubes (leaves) split, carries
 the parameters over and re-extracts; the parameters then hold one value per
 octree vertex / leaf, so traverse the scene again and restart the optimiser.
+``shape.extractor`` is what the surface is extracted on (the grid's
+:class:`~mi_flexicubes.FlexiCubes`, then the octree); both offer the methods a
+fit needs (``constrained``, ``edge_ends``, ``interpolate``, ``state``), so
+code over them has no case for each. ``state()`` / ``load_state()`` carry the
+cells through a checkpoint; ``surface_mesh()`` and ``tet_mesh()`` extract
+without touching the Mitsuba mesh.
 
 Writing into Mitsuba's mesh happens in one place, :class:`MeshAdapter`: the
 vertex buffer is padded to a capacity that only grows (in steps of 1.5x), so
@@ -397,7 +403,7 @@ def shape_class():
                 the shape's parameters stay as they are). Returns the detached
                 :class:`~mi_flexicubes.mesh.FlexiCubesMesh`."""
                 training = self.training if training is None else training
-                cells = self.fc if self.octree is None else self.octree
+                cells = self.extractor
                 params = {k: getattr(self, k) for k in PARAMS}
                 if sdf is not None:
                     params["sdf"] = sdf
@@ -439,6 +445,76 @@ def shape_class():
                 i = dr.arange(mi.UInt32, self.result.num_vertices) * 3
                 return mi.Point3f(*[dr.gather(mi.Float, buf, i + a, mode=dr.ReduceMode.Local)
                                     for a in range(3)])
+
+            @property
+            def extractor(self):
+                """What the surface is extracted on: :attr:`fc` (the uniform
+                grid, a :class:`~mi_flexicubes.FlexiCubes`) until refined, then
+                :attr:`octree`. Both offer the same methods for a fit:
+                ``extract``, ``constrained(sdf)`` (the SDF the extraction sees;
+                the identity on the grid), ``edge_ends(values)`` (values at
+                both ends of every edge: the sign regulariser),
+                ``trilinear_weights(points)`` / ``interpolate(sdf, points)``
+                (trilinear in the cell containing each point) and ``state()``
+                (for a checkpoint, see :meth:`load_state`)."""
+                return self.fc if self.octree is None else self.octree
+
+            def surface_mesh(self, training: bool = False, sdf=None):
+                """The surface of the current parameters (from ``sdf`` instead
+                of the shape's own SDF where given), detached, without writing
+                it into the Mitsuba mesh: inference split by default."""
+                sdf = self.sdf if sdf is None else sdf
+                with dr.suspend_grad():
+                    return self.extractor.extract(sdf, alpha=self.alpha, beta=self.beta, gamma=self.gamma,
+                                                  deform=self.deform, training=training)
+
+            def tet_mesh(self, sdf=None, untangle: bool = True):
+                """The tetrahedral mesh of the inside of the current parameters
+                (from ``sdf`` where given; inference mode; detached), see
+                :meth:`FlexiCubes.extract_tets <mi_flexicubes.FlexiCubes.extract_tets>`.
+                The uniform grid only: ValueError once refined."""
+                if self.octree is not None:
+                    raise ValueError("tet_mesh: tetrahedral meshes need the uniform grid; this shape is refined "
+                                     "(an octree)")
+                sdf = self.sdf if sdf is None else sdf
+                with dr.suspend_grad():
+                    return self.fc.extract_tets(sdf, alpha=self.alpha, beta=self.beta, gamma=self.gamma,
+                                                deform=self.deform, untangle=untangle)
+
+            def commit(self, scene_params, key: str | None = None) -> None:
+                """After :meth:`extract` was called directly (not through the
+                scene's ``params.update()``): make the scene rebuild its
+                acceleration structure around the mesh written last.
+                ``scene_params``: ``mi.traverse(scene)``; ``key`` the mesh's
+                ``vertex_positions`` entry there (default ``<id>.vertex_positions``)."""
+                key = f"{self.id()}.vertex_positions" if key is None else key
+                if key not in scene_params:
+                    raise KeyError(f"commit: {key!r} is not a parameter of the scene; pass the shape's "
+                                   "vertex_positions key")
+                self.adapter.commit(scene_params, key)
+
+            def state(self) -> dict:
+                """The cells' state for a checkpoint (numpy arrays; empty for
+                the uniform grid): ``extractor.state()``."""
+                return self.extractor.state()
+
+            def load_state(self, state, sdf) -> bool:
+                """Take up the cells a checkpoint's :meth:`state` describes (a
+                mapping holding its entries; others ignored), with ``sdf`` one
+                value per vertex of them and the other parameters zero. Returns
+                whether the cells changed (the parameters then change size:
+                traverse the scene again); ValueError for an invalid state."""
+                g = self.fc.grid
+                try:
+                    tree = Octree.from_state(state, g.res, (tuple(g.bbox_min), tuple(g.bbox_max)))
+                except ValueError as e:
+                    raise ValueError(f"the octree is invalid: {e}") from None
+                if tree is None:
+                    return False
+                if tree.n_vertices != len(sdf):
+                    raise ValueError(f"{len(sdf)} SDF values for an octree of {tree.n_vertices} vertices")
+                self.set_octree(tree, sdf)
+                return True
 
             def cells(self):
                 """The shape's cells as an :class:`~mi_flexicubes.octree.Octree`

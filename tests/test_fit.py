@@ -258,13 +258,14 @@ def test_grid_sdf_loss_fits_a_multiple_of_the_distance(tmp_path, scale):
     rec = Reconstruction(SPOT, str(tmp_path / "g"), small(w_sdf=2000.0, sdf_scale=scale, snapshot_every=0))
     rec.params.update(rec.opt)
     sdf = rec.opt["object.sdf"]
-    ls = rec._sdf_loss(np.random.default_rng(0), sdf, None, None)
-    pick = np.random.default_rng(0).choice(len(rec.sdf_pts), size=20000, replace=False)
-    pred = _trilinear_numpy(rec.shape.fc.grid, np.asarray(sdf.numpy(), float), rec.sdf_pts[pick])
-    want = np.mean((pred / scale - rec.sdf_vals[pick]) ** 2)
+    pool = rec.sdf_loss
+    ls = pool(np.random.default_rng(0), rec.shape, rec.scene, sdf)
+    pick = np.random.default_rng(0).choice(len(pool.points), size=20000, replace=False)
+    pred = _trilinear_numpy(rec.shape.fc.grid, np.asarray(sdf.numpy(), float), pool.points[pick])
+    want = np.mean((pred / scale - pool.values[pick]) ** 2)
     assert float(ls[0]) == pytest.approx(want, rel=1e-3)
     # the scale matters here (the sphere the fit starts from is not k times spot's distance)
-    other = np.mean((pred / (5.0 - scale) - rec.sdf_vals[pick]) ** 2)
+    other = np.mean((pred / (5.0 - scale) - pool.values[pick]) ** 2)
     assert abs(other - want) > 0.05 * want
 
 
@@ -278,18 +279,19 @@ def test_mesh_sdf_loss_is_the_signed_distance_to_the_extracted_mesh(tmp_path):
     cfg = small(iters=25, w_sdf=2000.0, w_mask=0.0, depth=False, w_dev=0.0, w_sign_start=0.0, w_sign_end=0.0,
                 lr_sdf=0.01, snapshot_every=0, sdf_loss="mesh", sdf_samples=400)
     rec = Reconstruction(SPOT, str(tmp_path / "m"), cfg)
-    assert len(rec.sdf_pts) == 60000
+    pool = rec.sdf_loss
+    assert len(pool.points) == 60000
     rec.params.update(rec.opt)
     V, F = rec.shape.result.numpy()
-    ls = rec._sdf_loss(np.random.default_rng(0), rec.opt["object.sdf"], None, None)
+    ls = pool(np.random.default_rng(0), rec.shape, rec.scene, rec.opt["object.sdf"])
     # the same loss, computed by brute force over all triangles
     rng = np.random.default_rng(0)
-    half = len(rec.sdf_pts) // 2
+    half = len(pool.points) // 2
     pick = np.concatenate([rng.choice(half, 200, replace=False), half + rng.choice(half, 200, replace=False)])
-    P = rec.sdf_pts[pick].astype(np.float64)
+    P = pool.points[pick].astype(np.float64)
     d = np.sqrt(brute_force_sq_distances(V, F, P).min(1))
     pred = np.where(inside(V, F, P), -d, d)
-    want = np.mean((pred - rec.sdf_vals[pick]) ** 2)
+    want = np.mean((pred - pool.values[pick]) ** 2)
     assert abs(float(ls[0]) - want) < 1e-3 * want
     rec.run(progress=False)
     sdf = rec.loss_history()["sdf"]
@@ -466,13 +468,13 @@ def test_split_backward_of_the_refinement_window_equals_one_backward(tmp_path):
     grads = {}
     for tracking in (False, True):
         rec = Reconstruction(SPOT, str(tmp_path / f"t{int(tracking)}"), cfg)
-        rec._tracking = lambda it, t=tracking: t
+        rec.loop.tracking = lambda it, t=tracking: t
         seen = {}
         rec.opt.step = lambda rec=rec, seen=seen: seen.update(sdf=dr.grad(rec.opt["object.sdf"]).numpy().copy())
         rec.step(0)
         grads[tracking] = seen["sdf"]
         if tracking:
-            image_only = rec.err_acc
+            image_only = rec.loop.image_gradient
     scale = np.abs(grads[False]).max()
     assert scale > 0
     assert np.allclose(grads[True], grads[False], atol=1e-4 * scale)
@@ -493,12 +495,15 @@ def test_refinement_with_the_sdf_loss_and_depth(tmp_path):
     assert np.all(np.isfinite(h["loss"][after])) and np.all(h["sdf"][after] > 0) and np.all(h["sign"][after] > 0)
     # the octree SDF loss matches a direct evaluation of the constrained field
     tree = rec.shape.octree
+    assert rec.shape.extractor is tree
     pick = np.arange(50)
+    points = rec.sdf_loss.points[pick]
     s, _ = tree.constrained(rec.shape.sdf)
-    got = rec._octree_trilinear(tree, s, pick).numpy()
+    got = rec.sdf_loss.interpolate(tree, s, pick).numpy()
+    assert np.allclose(tree.interpolate(rec.shape.sdf, points).numpy(), got, atol=1e-6)
     s = s.numpy()
-    leaf = tree.locate(rec.sdf_pts[pick])
-    u = (rec.sdf_pts[pick] - tree.leaf_min[leaf]) / tree.leaf_sizes[leaf]
+    leaf = tree.locate(points)
+    u = (points - tree.leaf_min[leaf]) / tree.leaf_sizes[leaf]
     want = np.zeros(len(pick))
     for c in range(8):
         o = np.array([c & 1, (c >> 1) & 1, (c >> 2) & 1])

@@ -23,6 +23,8 @@ LAYERS = [
                                                         "recon.progress"}),
     ("reconstruction: references, losses, diagnostics", {"recon.references", "recon.losses",
                                                          "recon.diagnostics"}),
+    ("reconstruction: the loop and the outputs", {"recon.loop", "recon.outputs"}),
+    ("reconstruction: the run", {"recon.run"}),
     ("reconstruction", {"fit"}),
     ("entry points", {"cli", "__init__", "__main__"}),
 ]

@@ -1,0 +1,222 @@
+"""What a reconstruction writes into its folder.
+
+* :func:`finish`: the final outputs, from the final parameters: ``mesh.ply``
+  and ``mesh.obj`` (the inference split, in the reference's coordinates;
+  without bubbles with ``drop_bubbles``), with ``tets`` ``tets.msh``,
+  ``renders/`` and ``evolution.png``, ``metrics.json`` (the mesh metrics
+  against a reference mesh, the mask IoU on the training views and
+  ``converged`` against ``min_iou``, with a ``warning`` below it),
+  ``losses.csv`` and ``losses.png``; returns the report of metrics.json;
+* :func:`write_snapshot`: ``snapshots/mesh_NNNNN.ply`` during the run;
+* :func:`write_views`: ``views.json``, the cameras; :func:`frame`, how the
+  grid's frame maps to the reference's coordinates.
+
+The functions over the run state take ``run``, a
+:class:`~mi_flexicubes.recon.run.Reconstruction` (they read its ``cfg``,
+``out``, ``shape``, ``scene``, ``params``, ``poses``, ``fov``, ``size``,
+``ref_mask``, ``ref_depth``, ``ref_mesh``, ``closed``, ``scale``, ``center``
+and ``loop``); the others name what they need.
+"""
+
+from __future__ import annotations
+
+import os
+
+import drjit as dr
+import numpy as np
+
+from .. import render as R
+from .config import as_dict
+from .loop import HISTORY_COLUMNS
+from .rundir import atomic_json
+
+#: the least height of the pictures in ``renders/``; the most frames of ``evolution.png``
+PICTURE_SIZE, EVOLUTION_FRAMES = 256, 8
+
+
+def frame(scale, center) -> dict:
+    """How the fit's grid frame maps to the reference's coordinates:
+    ``x_reference = x_grid / scale + center`` (an image folder: identity)."""
+    return {"scale": float(scale), "center": [float(c) for c in center],
+            "box": [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]],
+            "to_reference": "x_reference = x_grid / scale + center"}
+
+
+def write_views(path, fov, size, poses, grid_frame: dict, images=None) -> None:
+    """``views.json`` at ``path``: the cameras of a run (field of view in
+    degrees, image size, camera-to-world matrices in Mitsuba's convention
+    and in the grid frame, ``grid_frame`` from :func:`frame`) and, where
+    given, each view's reference image (``images``, paths relative to the
+    run folder)."""
+    atomic_json(path, {
+        "fov": float(fov), "size": int(size), "frame": grid_frame,
+        "views": [{"to_world": np.asarray(T, float).tolist(), **({"reference": images[i]} if images else {})}
+                  for i, T in enumerate(poses)]})
+
+
+def write_snapshot(out, it: int, shape, scale, center) -> str:
+    """The inference mesh of ``shape``'s current parameters, in the
+    reference's coordinates, as ``out/snapshots/mesh_NNNNN.ply`` (for
+    viewers and the frames of ``evolution.png``); returns its path."""
+    import trimesh
+
+    v, f = shape.surface_mesh(training=False).numpy()
+    d = os.path.join(out, "snapshots")
+    os.makedirs(d, exist_ok=True)
+    path = os.path.join(d, f"mesh_{it:05d}.ply")
+    trimesh.Trimesh(vertices=v / scale + center, faces=f, process=False).export(path + ".tmp.ply")
+    os.replace(path + ".tmp.ply", path)
+    return path
+
+
+def final_sdf(shape, drop_bubbles: bool):
+    """The SDF the final outputs are extracted from: the shape's, less its
+    bubbles with ``drop_bubbles`` (the uniform grid)."""
+    if not drop_bubbles:
+        return shape.sdf
+    from ..bubbles import remove_bubbles
+
+    return remove_bubbles(shape.fc.grid, shape.sdf)
+
+
+def set_mesh(shape, scene_params, training: bool, sdf=None):
+    """Extract ``shape`` with the given split (from ``sdf`` where given, else
+    its own) into the scene and rebuild the scene around it (``scene_params``:
+    ``mi.traverse(scene)``); returns the extraction."""
+    with dr.suspend_grad():
+        res = shape.extract(training=training, sdf=sdf)
+    shape.commit(scene_params)
+    return res
+
+
+def final_mesh(run):
+    """The inference-mode mesh of the run's current parameters (without
+    bubbles with ``drop_bubbles``) in the reference's coordinates:
+    (V, 3), (F, 3). The scene keeps the training mesh."""
+    v, f = set_mesh(run.shape, run.params, training=False, sdf=final_sdf(run.shape, run.cfg.drop_bubbles)).numpy()
+    set_mesh(run.shape, run.params, training=True)
+    return v / run.scale + run.center, f
+
+
+def write_mesh(out, vertices, faces) -> None:
+    """``mesh.ply`` and ``mesh.obj`` in ``out``, atomically."""
+    import trimesh
+
+    tm = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+    for name in ("mesh.ply", "mesh.obj"):
+        path = os.path.join(out, name)
+        tmp = path + ".tmp" + os.path.splitext(name)[1]
+        tm.export(tmp)
+        os.replace(tmp, path)
+
+
+def write_tets(path, shape, sdf, scale, center) -> dict:
+    """The tetrahedral mesh of ``shape``'s parameters with ``sdf`` (inference
+    mode, untangled) at ``path`` (Gmsh MSH 2.2), in the reference's
+    coordinates; returns its entry of metrics.json."""
+    from ..tetmesh import write_msh
+
+    tm = shape.tet_mesh(sdf, untangle=False)
+    with dr.suspend_grad():
+        tu = tm.untangle()
+        v, t = tu.numpy()
+    write_msh(path, v / scale + center, t)
+    return {"file": os.path.basename(path), "vertices": int(len(v)), "tets": int(len(t)),
+            "inverted_as_extracted": tm.num_inverted, "inverted_after_untangle": tu.num_inverted}
+
+
+def mask_iou(scene, ref_mask) -> float:
+    """The mean over the views of the IoU of the scene's mask (16 spp,
+    thresholded at 0.5) and the reference's (``ref_mask`` (views, H, W))."""
+    ious = []
+    for i in range(len(ref_mask)):
+        m = R.render_mask(scene, i, spp=16, seed=1000 + i).numpy() > 0.5
+        r = np.asarray(ref_mask[i]) > 0.5
+        ious.append(float((m & r).sum() / max((m | r).sum(), 1)))
+    return float(np.mean(ious))
+
+
+def write_renders(run, mesh=None) -> None:
+    """``renders/view_NNN.png`` (per view: reference and reconstruction
+    shaded, mask difference, depth error; at least :data:`PICTURE_SIZE`
+    pixels tall) and ``evolution.png`` (the snapshot meshes and the final
+    one, shaded with their wireframe); ``mesh`` the final mesh
+    ``(vertices, faces)`` in the grid frame (default: the scene's)."""
+    from .. import pictures as P
+
+    if mesh is None:
+        mesh = run.shape.result.numpy()
+    v, f = (np.asarray(a) for a in mesh)
+    d = os.path.join(run.out, "renders")
+    os.makedirs(d, exist_ok=True)
+    size = max(PICTURE_SIZE, int(run.size))
+    fit_caster = P._Caster(v, f)
+    ref_caster = None if run.ref_mesh is None else P._Caster(*run.ref_mesh)
+    for i, T in enumerate(run.poses):
+        img = P.view_panels((v, f), T, run.fov, size, ref_mesh=run.ref_mesh, ref_mask=run.ref_mask[i],
+                            ref_depth=None if run.ref_depth is None else run.ref_depth[i],
+                            title=f"view {i}", fit_caster=fit_caster, ref_caster=ref_caster)
+        P.write_png(os.path.join(d, f"view_{i:03d}.png"), img)
+    iters = run.cfg.iters
+    snaps = [(it, path) for it, path in P.snapshot_meshes(run.out) if it < iters]
+    if snaps:
+        frames = [(f"iteration {it}", path) for it, path in snaps]
+        frames.append((f"final ({iters})", (v / run.scale + run.center, f)))
+        P.write_png(os.path.join(run.out, "evolution.png"),
+                    P.evolution(frames, run.center, run.scale, max_frames=EVOLUTION_FRAMES))
+
+
+def write_losses(out, history) -> None:
+    """``losses.csv`` (a header of :data:`HISTORY_COLUMNS`) and, after at
+    least one iteration, ``losses.png`` in ``out``; ``history`` an
+    (iterations, columns) array."""
+    from .. import pictures as P
+
+    hist = np.asarray(history, np.float64).reshape(-1, len(HISTORY_COLUMNS))
+    np.savetxt(os.path.join(out, "losses.csv"), hist, delimiter=",", header=",".join(HISTORY_COLUMNS),
+               comments="")
+    if len(hist):
+        P.write_png(os.path.join(out, "losses.png"), P.losses_plot(hist, list(HISTORY_COLUMNS)))
+
+
+def finish(run) -> dict:
+    """Write the final outputs (the module docstring) from the parameters of
+    the last step (the optimiser's) and return the report of metrics.json."""
+    cfg, shape, out = run.cfg, run.shape, run.out
+    # the shape still holds the parameters the last step started from (or,
+    # for a finished run resumed, its initial ones): take the final ones
+    run.params.update(run.opt)
+    sdf = final_sdf(shape, cfg.drop_bubbles)  # one for every output below
+    v, f = set_mesh(shape, run.params, training=False, sdf=sdf).numpy()  # the final mesh, also rendered
+    v = v / run.scale + run.center
+    write_mesh(out, v, f)
+    write_renders(run, ((v - run.center) * run.scale, f))
+    iou = mask_iou(run.scene, run.ref_mask)
+    set_mesh(shape, run.params, training=True)
+    history = run.loop.history
+    report = {"iterations": cfg.iters, "history_columns": list(HISTORY_COLUMNS),
+              "final_losses": dict(zip(HISTORY_COLUMNS, history[-1])) if history else None,
+              "faces": int(len(f)), "vertices": int(len(v)), "config": as_dict(cfg)}
+    if run.ref_mesh is not None:
+        from ..metrics import mesh_metrics
+
+        rv, rf = run.ref_mesh
+        report["metrics"] = mesh_metrics((v - run.center) * run.scale, f, rv, rf) if len(f) else None
+        report["reference_closed"] = run.closed
+    report["mask_iou"] = iou
+    report["frame"] = frame(run.scale, run.center)
+    # a fit this far from the training views is no result: the inputs are
+    # wrong (poses, masks) or the optimisation diverged
+    report["converged"] = bool(iou >= cfg.min_iou)
+    if not report["converged"]:
+        report["warning"] = (f"mask IoU {iou:.3f} on the training views is below min_iou "
+                             f"{cfg.min_iou}: check the camera poses and masks")
+    if cfg.drop_bubbles:
+        from ..bubbles import count_bubbles
+
+        report["bubbles_removed"] = count_bubbles(shape.fc.grid, shape.sdf)
+    if cfg.tets:
+        report["tets"] = write_tets(os.path.join(out, "tets.msh"), shape, sdf, run.scale, run.center)
+    atomic_json(os.path.join(out, "metrics.json"), report)
+    write_losses(out, history)
+    return report

@@ -1,0 +1,224 @@
+"""One reconstruction run: :class:`Reconstruction` and :func:`fit` (the
+losses and outputs are described in :mod:`mi_flexicubes.fit`, which
+re-exports both).
+
+A run starts by guarding its output folder (:class:`~.rundir.RunFolder`),
+loads or renders its references (:mod:`.references`), builds the scene
+around a ``flexicubes`` shape and the optimisation (:class:`~.loop.Loop`),
+and on ``resume`` takes up its checkpoint. :meth:`Reconstruction.run` then
+iterates (:meth:`.loop.Loop.run`) with snapshots and checkpoints, and
+:meth:`Reconstruction.finish` writes the outputs (:mod:`.outputs`).
+"""
+
+from __future__ import annotations
+
+import os
+
+import mitsuba as mi
+import numpy as np
+
+from .. import render as R
+from ..grid import Grid, check_memory
+from ..mesh_sdf import is_closed
+from . import outputs
+from .config import ConfigError, FitConfig, RunError, validate
+from .loop import Loop
+from .losses import SDFLoss
+from .progress import deferred_interrupts
+from .references import check_views, load_image_folder, load_reference_mesh, render_references
+from .rundir import RunFolder, load_checkpoint, restore_optimizer, run_identity, save_checkpoint
+
+
+def _plugin_message(e: Exception) -> str:
+    """The one line of an error raised inside the shape plugin's constructor
+    (Mitsuba passes it on inside a longer message)."""
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+    for ln in reversed(lines):
+        for kind in ("ValueError: ", "MemoryError: ", "RuntimeError: "):
+            if kind in ln:
+                return ln.split(kind, 1)[1]
+    return lines[-1] if lines else type(e).__name__
+
+
+class Reconstruction:
+    """One reconstruction run of ``reference`` (a mesh file, or a folder of
+    masks with ``cameras.json``) into the folder ``out`` with the options
+    ``cfg``; ``resume`` continues from the folder's checkpoint. Raises
+    :class:`RunError` (one line) for what keeps it from starting; a start
+    that fails leaves a folder that was new or empty as it was. Use :func:`fit`.
+
+    The references: ``poses``, ``fov``, ``size``, ``ref_mask``,
+    ``ref_depth``, ``ref_mesh`` (in the grid frame, or None), ``closed``,
+    ``scale``, ``center`` (:meth:`frame`). The optimisation: ``scene``,
+    ``shape``, ``loop`` (:class:`~.loop.Loop`: ``opt``, ``params``,
+    ``keys``, ``history``, ``start`` are its), ``sdf_loss``
+    (:class:`~.losses.SDFLoss` or None)."""
+
+    def __init__(self, reference: str, out: str, cfg: FitConfig, resume: bool = False):
+        try:
+            cfg = validate(cfg)
+        except ConfigError as e:
+            raise RunError(str(e)) from e
+        self._cfg, self.out, self.reference = cfg, out, reference
+        self.loop = None
+        if cfg.w_sdf > 0 and os.path.isdir(reference):
+            raise RunError("w_sdf: the SDF loss needs a reference mesh, not images")
+        self.folder = RunFolder(out, run_identity(reference, cfg))
+        self.folder.check(resume, cfg.iters)
+        try:
+            self._start(resume)
+        except BaseException:
+            # a run that could not start leaves no files behind in a folder
+            # that was new or empty (so the same command can be run again)
+            if self.folder.fresh:
+                self.folder.discard()
+            raise
+
+    def _start(self, resume):
+        cfg, reference, out = self.cfg, self.reference, self.out
+        # the run's identity first: a start-up that is killed leaves a folder
+        # that the same command (or --resume) takes up again
+        self.folder.write_run_json()
+        try:
+            check_memory(Grid.create(cfg.res), training=True, optimizer=True)
+        except (ValueError, MemoryError) as e:
+            raise RunError(str(e)) from None
+        rig = R.load_rig(cfg.rig or None)
+        self.ref_mesh = None
+        self.closed = False
+        if os.path.isdir(reference):
+            fov, poses, masks, depths = load_image_folder(reference)
+            self.fov, self.poses = fov, poses
+            self.size = masks.shape[1]
+            self.ref_mask, self.ref_depth = masks, depths
+            self.scale, self.center = 1.0, np.zeros(3)
+            check_views(poses, fov, masks, reference)
+        else:
+            v, f, self.scale, self.center = load_reference_mesh(reference)
+            self.ref_mesh = (v, f)
+            self.closed = is_closed(v, f)
+            self.fov, self.size = float(rig["fov"]), cfg.image_size
+            self.poses = R.fibonacci_views(cfg.views, float(rig["distance"]), rig.get("up", (0, 1, 0)))
+            self.ref_mask, self.ref_depth = render_references(
+                v, f, self.poses, self.size, self.fov, os.path.join(out, "references"))
+        self.sdf_loss = None
+        if cfg.w_sdf > 0:
+            if self.ref_mesh is None:
+                raise RunError("w_sdf: the SDF loss needs a reference mesh, not images")
+            if not self.closed:
+                raise RunError("w_sdf: the SDF loss needs a closed (watertight) reference mesh; "
+                               f"{reference} is open: use the image losses only (w_sdf 0)")
+            self.sdf_loss = SDFLoss(*self.ref_mesh, mode=cfg.sdf_loss, samples=cfg.sdf_samples,
+                                    scale=cfg.sdf_scale, seed=cfg.seed)
+        if not cfg.depth:
+            self.ref_depth = None
+        shape = {"type": "flexicubes", "resolution": cfg.res, "init": cfg.init, "training": True}
+        try:
+            self.scene = mi.load_dict(R.mask_scene_dict(shape, self.poses, self.size, self.fov))
+        except (ValueError, RuntimeError) as e:
+            raise RunError(_plugin_message(e)) from None
+        self.shape = self.scene.shapes()[0]
+        self.loop = Loop(self.scene, self.shape, cfg, self.ref_mask, self.ref_depth, self.sdf_loss)
+        if resume and os.path.isfile(self.folder.checkpoint):
+            self._load_checkpoint()
+        self.folder.write_run_json(self.frame())
+        images = (None if self.ref_mesh is None else
+                  [os.path.join("references", f"view_{i:03d}.exr") for i in range(len(self.poses))])
+        outputs.write_views(os.path.join(out, "views.json"), self.fov, self.size, self.poses, self.frame(), images)
+
+    # ---- the run's state
+    @property
+    def cfg(self) -> FitConfig:
+        """The options (setting them sets the loop's too: the output options
+        act on :meth:`finish`)."""
+        return self._cfg
+
+    @cfg.setter
+    def cfg(self, cfg: FitConfig) -> None:
+        self._cfg = cfg
+        if self.loop is not None:
+            self.loop.cfg = cfg
+
+    opt = property(lambda self: self.loop.opt, doc="the ``mi.ad.Adam`` of the shape's parameters")
+    params = property(lambda self: self.loop.params, doc="``mi.traverse(scene)``")
+    keys = property(lambda self: self.loop.keys, doc="the optimised parameters' keys")
+    history = property(lambda self: self.loop.history, doc="the loss history (rows of HISTORY_COLUMNS)")
+    start = property(lambda self: self.loop.start, doc="the first iteration :meth:`run` does")
+
+    def frame(self) -> dict:
+        """How the fit's grid frame maps to the reference's coordinates:
+        ``x_reference = x_grid / scale + center`` (an image folder: identity)."""
+        return outputs.frame(self.scale, self.center)
+
+    # ---- the optimisation
+    def step(self, it: int, timer=None) -> float:
+        """One iteration (:meth:`.loop.Loop.step`); returns the loss."""
+        return self.loop.step(it, timer)
+
+    def refine(self) -> int:
+        """One adaptive refinement (:meth:`.loop.Loop.refine`); returns the cells split."""
+        return self.loop.refine()
+
+    def loss_history(self) -> dict:
+        """The losses so far: column name (``HISTORY_COLUMNS``) -> (iterations,) array."""
+        return self.loop.loss_history()
+
+    def run(self, stop_after: int | None = None, progress: bool = True) -> dict:
+        """The iterations left (with snapshots and checkpoints), then
+        :meth:`finish`; returns its report. KeyboardInterrupt after iteration
+        ``stop_after`` (the checkpoints written are kept)."""
+        self.loop.run(stop_after, progress, snapshot=self.snapshot, checkpoint=self.save_checkpoint,
+                      checkpoint_file=self.folder.checkpoint)
+        return self.finish()
+
+    # ---- checkpoints
+    def save_checkpoint(self, it: int) -> None:
+        """``checkpoint.npz`` after iteration ``it`` (:func:`.rundir.save_checkpoint`)."""
+        loop = self.loop
+        state = dict(self.shape.state())
+        if loop.image_gradient is not None:
+            state["err_acc"] = loop.image_gradient
+        save_checkpoint(self.folder.checkpoint, it, loop.history_array(), self.scale, self.center, loop.opt,
+                        loop.keys, state)
+
+    def _load_checkpoint(self):
+        path, loop = self.folder.checkpoint, self.loop
+        ck = load_checkpoint(path)
+        try:
+            changed = self.shape.load_state(ck, ck["p_sdf"])
+        except ValueError as e:
+            raise RunError(f"resume: {path}: {e}") from None
+        if changed:
+            loop.new_optimizer()
+        if "err_acc" in ck:
+            loop.image_gradient = ck["err_acc"]
+        restore_optimizer(ck, loop.opt, loop.keys, path)
+        loop.start = int(ck["iteration"]) + 1
+        if loop.start > self.cfg.iters:
+            raise RunError(f"iters: the run in {self.out} has done {loop.start} iterations; set it to "
+                           f"{loop.start} or more to continue or rewrite it, or choose another folder "
+                           "(nothing was changed)")
+        loop.history = [list(r) for r in ck["history"]]
+
+    # ---- outputs
+    def snapshot(self, it: int) -> None:
+        """``snapshots/mesh_NNNNN.ply``: the inference mesh of the current
+        parameters in the reference's coordinates (:func:`.outputs.write_snapshot`)."""
+        outputs.write_snapshot(self.out, it, self.shape, self.scale, self.center)
+
+    def final_mesh(self):
+        """The inference-mode mesh in the reference's coordinates: (V, 3), (F, 3)."""
+        return outputs.final_mesh(self)
+
+    def finish(self) -> dict:
+        """Write the final outputs from the final parameters; returns the
+        report of metrics.json (:func:`.outputs.finish`)."""
+        return outputs.finish(self)
+
+
+def fit(reference: str, out: str, cfg: FitConfig | None = None, resume: bool = False,
+        stop_after: int | None = None, progress: bool = True) -> dict:
+    """Run (or resume) a reconstruction; returns the metrics report."""
+    with deferred_interrupts():
+        rec = Reconstruction(reference, out, cfg or FitConfig(), resume=resume)
+        return rec.run(stop_after=stop_after, progress=progress)
