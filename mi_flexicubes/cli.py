@@ -440,7 +440,8 @@ def cmd_fit(args):
     report, rc = _run_fit("fit", args.reference, args.out, cfg, args.resume)
     if report is None:
         return rc
-    summary = {k: report[k] for k in ("faces", "vertices", "mask_iou", "converged") if k in report}
+    summary = {k: report[k] for k in ("faces", "vertices", "mask_iou", "heldout_mask_iou", "converged")
+               if k in report}
     if report.get("metrics"):
         summary.update({k: report["metrics"][k] for k in ("cd", "f1", "ecd", "ef1", "sa_lt_10deg_pct",
                                                            "non_manifold_edges", "non_manifold_vertices",
@@ -547,9 +548,11 @@ def build_parser() -> argparse.ArgumentParser:
     fp = sub.add_parser("fit", parents=[common],
                         help="reconstruct a reference mesh or image folder by inverse rendering",
                         description="Optimise a FlexiCubes shape so that its renders match a reference mesh's "
-                                    "(or a folder of masks with cameras.json); see docs/reconstruction.md. "
+                                    "(or a folder of masks with cameras: cameras.json, transforms*.json, COLMAP, "
+                                    "IDR/NeuS cameras.npz); see docs/reconstruction.md and docs/photogrammetry.md. "
                                     "Exit status 3 when the fit did not converge (outputs kept).")
-    fp.add_argument("reference", help="a mesh file (.obj, .ply, ...) or a folder with masks and cameras.json")
+    fp.add_argument("reference", help="a mesh file (.obj, .ply, ...) or a folder of images or masks with "
+                    "cameras (docs/photogrammetry.md)")
     fp.add_argument("--out", required=True, help="the output folder (new or empty, or this run's to --resume)")
     fp.add_argument("--resume", action="store_true", help="continue the run saved in --out (a finished run: "
                     "write its outputs again, with --tets and --drop-bubbles as given)")

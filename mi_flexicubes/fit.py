@@ -79,8 +79,9 @@ from .grid import Grid, check_memory
 from .mesh_sdf import inside_scene, is_closed, signed_distance
 from .recon.losses import sign_regularizer, trilinear  # noqa: F401  (also reachable as fit.*)
 from .recon.progress import Progress, deferred_interrupts, poll_interrupt
+from .recon.cameras import Camera
 from .recon.references import (check_views, load_image_folder, load_reference_mesh,  # noqa: F401
-                               render_references, rigid_transform_problem)
+                               render_references, rigid_transform_problem, training_views)
 from .recon.rundir import (adam_moments, atomic_json, atomic_savez, checkpoint_iterations, file_digest,
                            set_adam_moments)
 from .recon.config import (DEPTH_LOSSES, OUTPUT_OPTIONS, SDF_LOSSES, ConfigError, FitConfig,  # noqa: F401
@@ -158,20 +159,23 @@ class Reconstruction:
         self.ref_mesh = None
         self.closed = False
         if os.path.isdir(reference):
-            fov, poses, masks, depths = load_image_folder(reference)
-            self.fov, self.poses = fov, poses
-            self.size = masks.shape[1]
-            self.ref_mask, self.ref_depth = masks, depths
-            self.scale, self.center = 1.0, np.zeros(3)
-            check_views(poses, fov, masks, reference)
+            views = load_image_folder(reference, cfg.image_size, cfg.bbox or None, cfg.masks)
+            self.cameras, self.splits = views.cameras, views.splits
+            self.ref_mask, self.ref_depth = views.masks, views.depths
+            self.scale, self.center = views.scale, views.center
+            check_views(self.cameras, self.ref_mask, reference)
         else:
-            v, f, self.scale, self.center = load_reference_mesh(reference)
+            v, f, self.scale, self.center = load_reference_mesh(reference, cfg.bbox or None)
             self.ref_mesh = (v, f)
             self.closed = is_closed(v, f)
-            self.fov, self.size = float(rig["fov"]), cfg.image_size
-            self.poses = R.fibonacci_views(cfg.views, float(rig["distance"]), rig.get("up", (0, 1, 0)))
+            self.cameras = [Camera(T, float(rig["fov"]), cfg.image_size, cfg.image_size) for T in
+                            R.fibonacci_views(cfg.views, float(rig["distance"]), rig.get("up", (0, 1, 0)))]
+            self.splits = ["train"] * len(self.cameras)
             self.ref_mask, self.ref_depth = render_references(
-                v, f, self.poses, self.size, self.fov, os.path.join(out, "references"))
+                v, f, self.cameras, out_dir=os.path.join(out, "references"))
+        self.train, self.heldout = training_views(self.splits, cfg.holdout)
+        if not len(self.train):
+            raise RunError(f"holdout: no view of {reference} is left to train on")
         if cfg.w_sdf > 0:
             if self.ref_mesh is None:
                 raise RunError("w_sdf: the SDF loss needs a reference mesh, not images")
@@ -183,7 +187,7 @@ class Reconstruction:
             self.ref_depth = None
         shape = {"type": "flexicubes", "resolution": cfg.res, "init": cfg.init, "training": True}
         try:
-            self.scene = mi.load_dict(R.mask_scene_dict(shape, self.poses, self.size, self.fov))
+            self.scene = mi.load_dict(R.mask_scene_dict(shape, self.cameras))
         except (ValueError, RuntimeError) as e:
             raise RunError(_plugin_message(e)) from None
         self.shape = self.scene.shapes()[0]
@@ -199,9 +203,21 @@ class Reconstruction:
         self._write_run_json()
         self._write_views()
 
+    @property
+    def poses(self) -> list:
+        """The views' camera-to-world matrices (grid frame, Mitsuba's axes)."""
+        return [c.to_world for c in self.cameras]
+
+    @property
+    def fov(self) -> float:
+        """The first view's horizontal field of view (degrees)."""
+        return float(self.cameras[0].fov)
+
     def frame(self) -> dict:
         """How the fit's grid frame maps to the reference's coordinates:
-        ``x_reference = x_grid / scale + center`` (an image folder: identity)."""
+        ``x_reference = x_grid / scale + center`` (a mesh: its box or
+        ``bbox``; an image folder: the box of its format, ``bbox`` or the
+        masks' visual hull, :func:`.recon.references.load_image_folder`)."""
         return {"scale": float(self.scale), "center": [float(c) for c in self.center],
                 "box": [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]],
                 "to_reference": "x_reference = x_grid / scale + center"}
@@ -348,7 +364,7 @@ class Reconstruction:
         mark("extraction")
         vb = self.shape.vertex_buffer()  # differentiable in the parameters; the renders use it
         rng = np.random.default_rng([cfg.seed, it])
-        views = rng.choice(len(self.poses), size=min(cfg.batch, len(self.poses)), replace=False)
+        views = self.train[rng.choice(len(self.train), size=min(cfg.batch, len(self.train)), replace=False)]
         l_mask = l_depth = 0.0
         image_loss = mi.Float(0.0)
         for view in views:
@@ -528,15 +544,21 @@ class Reconstruction:
         os.replace(path + ".tmp.ply", path)
 
     def _write_views(self):
-        """``views.json``: the cameras of the run (field of view in degrees,
-        image size, camera-to-world matrices in Mitsuba's convention and in
-        the grid frame, see :meth:`frame`) and each view's reference image."""
+        """``views.json``: the cameras of the run (each one's camera-to-world
+        matrix in Mitsuba's convention and in the grid frame, see
+        :meth:`frame`; field of view in degrees, film size, principal point
+        offset: :meth:`.recon.cameras.Camera.as_json`), whether it was
+        trained on or held out, and each view's reference image; ``fov`` and
+        ``size`` at the top: the first view's."""
         images = (None if self.ref_mesh is None else
-                  [os.path.join("references", f"view_{i:03d}.exr") for i in range(len(self.poses))])
+                  [os.path.join("references", f"view_{i:03d}.exr") for i in range(len(self.cameras))])
+        held = set(int(i) for i in self.heldout)
         atomic_json(os.path.join(self.out, "views.json"), {
-            "fov": float(self.fov), "size": int(self.size), "frame": self.frame(),
-            "views": [{"to_world": np.asarray(T, float).tolist(), **({"reference": images[i]} if images else {})}
-                      for i, T in enumerate(self.poses)]})
+            "fov": float(self.cameras[0].fov), "size": int(max(self.cameras[0].width, self.cameras[0].height)),
+            "frame": self.frame(),
+            "views": [{**c.as_json(), "split": self.splits[i], "heldout": i in held,
+                       **({"reference": images[i]} if images else {})}
+                      for i, c in enumerate(self.cameras)]})
 
     def run(self, stop_after: int | None = None, progress: bool = True):
         cfg = self.cfg
@@ -606,7 +628,8 @@ class Reconstruction:
             tm.export(tmp)
             os.replace(tmp, path)
         self._write_renders(((v - self.center) * self.scale, f))
-        iou = self._mask_iou()
+        iou = self._mask_iou(self.train)
+        heldout_iou = self._mask_iou(self.heldout) if len(self.heldout) else None
         self._set_mesh(training=True)
         report = {"iterations": self.cfg.iters, "history_columns": list(HISTORY_COLUMNS),
                   "final_losses": dict(zip(HISTORY_COLUMNS, self.history[-1])) if self.history else None,
@@ -619,6 +642,9 @@ class Reconstruction:
             report["metrics"] = mesh_metrics(vn, f, rv, rf) if len(f) else None
             report["reference_closed"] = self.closed
         report["mask_iou"] = iou
+        if heldout_iou is not None:
+            report["heldout_mask_iou"] = heldout_iou
+            report["heldout_views"] = [int(i) for i in self.heldout]
         report["frame"] = self.frame()
         # a fit this far from the training views is no result: the inputs are
         # wrong (poses, masks) or the optimisation diverged
@@ -654,9 +680,10 @@ class Reconstruction:
         return {"file": "tets.msh", "vertices": int(len(v)), "tets": int(len(t)),
                 "inverted_as_extracted": tm.num_inverted, "inverted_after_untangle": tu.num_inverted}
 
-    def _mask_iou(self):
+    def _mask_iou(self, views):
+        """The mean mask IoU of the scene's current mesh on ``views``."""
         ious = []
-        for i in range(len(self.poses)):
+        for i in (int(j) for j in views):
             m = R.render_mask(self.scene, i, spp=16, seed=1000 + i).numpy() > 0.5
             r = self.ref_mask[i] > 0.5
             ious.append(float((m & r).sum() / max((m | r).sum(), 1)))
@@ -675,11 +702,14 @@ class Reconstruction:
         v, f = (np.asarray(a) for a in mesh)
         d = os.path.join(self.out, "renders")
         os.makedirs(d, exist_ok=True)
-        size = max(PICTURE_SIZE, int(self.size))
         fit_caster = P._Caster(v, f)
         ref_caster = None if self.ref_mesh is None else P._Caster(*self.ref_mesh)
-        for i, T in enumerate(self.poses):
-            img = P.view_panels((v, f), T, self.fov, size, ref_mesh=self.ref_mesh, ref_mask=self.ref_mask[i],
+        for i, cam in enumerate(self.cameras):
+            if cam.width != cam.height or cam.principal_point_offset_x or cam.principal_point_offset_y:
+                continue  # the panels draw square, centred cameras only
+            size = max(PICTURE_SIZE, int(cam.width))
+            img = P.view_panels((v, f), cam.to_world, cam.fov, size, ref_mesh=self.ref_mesh,
+                                ref_mask=self.ref_mask[i],
                                 ref_depth=None if self.ref_depth is None else self.ref_depth[i],
                                 title=f"view {i}", fit_caster=fit_caster, ref_caster=ref_caster)
             P.write_png(os.path.join(d, f"view_{i:03d}.png"), img)

@@ -64,6 +64,8 @@ def fibonacci_views(n: int, distance: float, up=(0.0, 1.0, 0.0)) -> list[np.ndar
 
 
 def sensor_dict(to_world, size: int, fov: float) -> dict:
+    """A square ``perspective`` sensor (``fov`` horizontal, degrees); other
+    cameras give their own (``recon.cameras.Camera.sensor_dict``)."""
     return {"type": "perspective", "fov": float(fov), "to_world": mi.ScalarTransform4f(np.asarray(to_world).tolist()),
             "film": {"type": "hdrfilm", "width": int(size), "height": int(size), "pixel_format": "luminance",
                      "rfilter": {"type": "box"}, "sample_border": True}}
@@ -90,7 +92,21 @@ def shaded_integrator() -> dict:
     return {"type": "direct_projective", "sppc": 1, "sppp": 1, "sppi": 0, "guiding": "none"}
 
 
-def shaded_scene_dict(shape, views, size: int, fov: float, light_direction=(-0.3, -0.7, -0.6),
+def view_sensor(view, size=None, fov=None) -> dict:
+    """The sensor dict of one view: a camera-to-world matrix (with the
+    square ``size`` and ``fov`` of :func:`sensor_dict`), a sensor dict, or
+    an object with a ``sensor_dict()`` method (``recon.cameras.Camera``:
+    per-view size, fov and principal point)."""
+    if isinstance(view, dict):
+        return view
+    if hasattr(view, "sensor_dict"):
+        return view.sensor_dict()
+    if size is None or fov is None:
+        raise ValueError("views: a camera-to-world matrix needs the size and fov of its sensor")
+    return sensor_dict(view, size, fov)
+
+
+def shaded_scene_dict(shape, views, size: int | None = None, fov: float | None = None, light_direction=(-0.3, -0.7, -0.6),
                       irradiance: float = 2.5, ambient: float = 0.15, albedo: float = 0.6) -> dict:
     """A scene rendering ``shape`` (a plugin dict or a loaded ``mi.Mesh``),
     grey diffuse, lit by a directional light (``light_direction``, the
@@ -110,13 +126,14 @@ def shaded_scene_dict(shape, views, size: int, fov: float, light_direction=(-0.3
     if ambient > 0:
         d["env"] = {"type": "constant", "radiance": {"type": "rgb", "value": float(ambient)}}
     for i, T in enumerate(views):
-        d[f"view_{i:03d}"] = sensor_dict(T, size, fov)
+        d[f"view_{i:03d}"] = view_sensor(T, size, fov)
     return d
 
 
-def mask_scene_dict(shape, views, size: int, fov: float, sppp: int = 1) -> dict:
+def mask_scene_dict(shape, views, size: int | None = None, fov: float | None = None, sppp: int = 1) -> dict:
     """A scene rendering ``1 - mask`` of ``shape`` (a plugin dict or a loaded
-    ``mi.Mesh``) from each view (one sensor each)."""
+    ``mi.Mesh``) from each view (one sensor each, :func:`view_sensor`: a
+    matrix with ``size`` and ``fov``, or a camera of its own)."""
     black = {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}}
     if isinstance(shape, dict):
         obj = dict(shape, bsdf=black)
@@ -128,7 +145,7 @@ def mask_scene_dict(shape, views, size: int, fov: float, sppp: int = 1) -> dict:
          "env": {"type": "constant", "radiance": {"type": "rgb", "value": 1.0}},
          "object": obj}
     for i, T in enumerate(views):
-        d[f"view_{i:03d}"] = sensor_dict(T, size, fov)
+        d[f"view_{i:03d}"] = view_sensor(T, size, fov)
     return d
 
 
@@ -195,10 +212,12 @@ def _vertex(flat, index, active):
                         for a in range(3)])
 
 
-def write_exr(path: str, channels: dict, size: int) -> None:
-    """Write named single-channel (H*W,) or (H, W) arrays as one EXR, atomically."""
+def write_exr(path: str, channels: dict, size) -> None:
+    """Write named single-channel (H*W,) or (H, W) arrays as one EXR,
+    atomically; ``size`` the side of a square image or ``(H, W)``."""
     names = list(channels)
-    arr = np.stack([np.asarray(channels[k], np.float32).reshape(size, size) for k in names], axis=-1)
+    h, w = (size, size) if np.isscalar(size) else (int(size[0]), int(size[1]))
+    arr = np.stack([np.asarray(channels[k], np.float32).reshape(h, w) for k in names], axis=-1)
     bmp = mi.Bitmap(arr, mi.Bitmap.PixelFormat.MultiChannel, names)
     tmp = path + ".tmp.exr"
     bmp.write(tmp)

@@ -150,7 +150,7 @@ def test_bad_references(tmp_path):
     empty_folder.mkdir()
     with pytest.raises(RunError, match="cameras.json"):
         Reconstruction(str(empty_folder), str(tmp_path / "o3"), small())
-    # mismatched image sizes
+    # views of different sizes are accepted (each has its own camera); empty masks are not
     from mi_flexicubes import render as R
 
     R.write_exr(str(empty_folder / "a.exr"), {"Y": np.zeros((32, 32))}, 32)
@@ -158,7 +158,7 @@ def test_bad_references(tmp_path):
     eye = np.eye(4).tolist()
     (empty_folder / "cameras.json").write_text(json.dumps(
         {"fov": 40, "views": [{"mask": "a.exr", "to_world": eye}, {"mask": "b.exr", "to_world": eye}]}))
-    with pytest.raises(RunError, match="must match"):
+    with pytest.raises(RunError, match="view 0 .*the mask is empty"):
         Reconstruction(str(empty_folder), str(tmp_path / "o4"), small())
     (empty_folder / "cameras.json").write_text(json.dumps({"fov": 40, "views": [{"mask": "a.exr"}]}))
     with pytest.raises(RunError, match="to_world"):

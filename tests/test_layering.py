@@ -21,8 +21,9 @@ LAYERS = [
     ("Mitsuba shape", {"shape"}),
     ("reconstruction: options, run folders, progress", {"recon", "recon.config", "recon.rundir",
                                                         "recon.progress"}),
-    ("reconstruction: references, losses, diagnostics", {"recon.references", "recon.losses",
-                                                         "recon.diagnostics"}),
+    ("reconstruction: cameras, references, losses, diagnostics", {"recon.cameras", "recon.formats",
+                                                                  "recon.references", "recon.losses",
+                                                                  "recon.diagnostics"}),
     ("reconstruction", {"fit"}),
     ("entry points", {"cli", "__init__", "__main__"}),
 ]

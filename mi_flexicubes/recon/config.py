@@ -12,7 +12,8 @@ bounds (``dataclasses.field(metadata=...)``). From them come
 * :func:`from_arguments`, the config of parsed flags.
 
 An option's entry in ``metadata``: ``help``; ``kind`` one of ``int``,
-``float``, ``choice``, ``bool``, ``str``, ``ints`` (a list of integers);
+``float``, ``choice``, ``bool``, ``str``, ``ints`` (a list of integers),
+``floats`` (``count`` numbers, or none);
 ``min`` / ``max`` (inclusive) or ``gt`` (exclusive lower bound);
 ``choices``; ``flag`` (a flag name other than the field's).
 """
@@ -37,7 +38,7 @@ OUTPUT_OPTIONS = ("tets", "drop_bubbles", "min_iou")
 
 def _opt(default, help, kind=None, **meta):
     kind = kind or {bool: "bool", int: "int", float: "float", str: "str"}[type(default)]
-    if kind == "ints":
+    if kind in ("ints", "floats"):
         return field(default_factory=lambda: tuple(default), metadata=dict(help=help, kind=kind, **meta))
     return field(default=default, metadata=dict(help=help, kind=kind, **meta))
 
@@ -50,7 +51,9 @@ class FitConfig:
     res: int = _opt(64, "grid resolution: cubes per axis", min=2, max=MAX_CUBIC_RESOLUTION)
     iters: int = _opt(1000, "optimisation iterations", min=1)
     views: int = _opt(8, "views rendered of a reference mesh (a Fibonacci sphere of cameras)", min=1)
-    image_size: int = _opt(128, "width and height of the rendered reference views, in pixels", min=8, max=4096)
+    image_size: int = _opt(128, "width and height of the rendered reference views, in pixels; for an image "
+                           "folder the longest side its masks and depth are resampled to (area filtering, "
+                           "aspect ratio kept)", min=8, max=4096)
     batch: int = _opt(4, "views rendered per iteration (random subset)", min=1)
     seed: int = _opt(0, "seed of every random choice (views, samples); the same seed repeats a run",
                      min=0, max=2**32 - 1)
@@ -92,6 +95,14 @@ class FitConfig:
     tets: bool = _opt(False, "also write OUT/tets.msh, a tetrahedral mesh of the result (Gmsh MSH 2.2)")
     drop_bubbles: bool = _opt(False, "write the final outputs without bubbles (12-triangle closed surfaces "
                               "around single grid vertices of the other sign than all six neighbours)")
+    bbox: tuple = _opt((), "the object's box in the reference's coordinates, xmin ymin zmin xmax ymax zmax, "
+                       "mapped into the grid's box [-1, 1]^3 with a margin (default: a mesh's bounding box; for "
+                       "an image folder the box its format records, else the masks' visual hull)",
+                       kind="floats", count=6)
+    holdout: int = _opt(0, "hold every K-th view out of training and score the fit's mask IoU on them "
+                        "(heldout_mask_iou; 0: none; the val/test splits of transforms files are held out "
+                        "always)", min=0)
+    masks: str = _opt("", "mask folder of a COLMAP model (default: masks/ next to images/)")
     min_iou: float = _opt(0.3, "the fit fails (exit status 3, outputs kept) when the final mask IoU on the "
                           "training views is below this", min=0.0, max=1.0)
 
@@ -138,6 +149,12 @@ def _check_field(f, x) -> None:
         if not isinstance(x, (tuple, list)) or not all(isinstance(i, int) and not isinstance(i, bool) for i in x):
             raise ConfigError(f.name, f"expected a list of integers, got {x!r}")
         return
+    if kind == "floats":
+        n = m["count"]
+        if not isinstance(x, (tuple, list)) or len(x) not in (0, n) or not all(
+                isinstance(i, (int, float)) and not isinstance(i, bool) and math.isfinite(i) for i in x):
+            raise ConfigError(f.name, f"expected {n} finite numbers (or none), got {x!r}")
+        return
     if kind == "int" and (isinstance(x, bool) or not isinstance(x, int)):
         raise ConfigError(f.name, f"expected an integer, got {x!r}")
     if kind == "float" and (isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x)):
@@ -161,7 +178,16 @@ def validate(cfg: FitConfig) -> FitConfig:
         raise ConfigError("cfg", f"expected a FitConfig, got {type(cfg).__name__}")
     for f in fields(FitConfig):
         _check_field(f, getattr(cfg, f.name))
-    cfg = replace(cfg, refine_at=tuple(sorted(int(r) for r in cfg.refine_at)))
+    cfg = replace(cfg, refine_at=tuple(sorted(int(r) for r in cfg.refine_at)),
+                  bbox=tuple(float(b) for b in cfg.bbox))
+    if cfg.bbox and not all(cfg.bbox[k + 3] > cfg.bbox[k] for k in range(3)):
+        raise ConfigError("bbox", f"expected xmin ymin zmin xmax ymax zmax with each max > its min, "
+                          f"got {list(cfg.bbox)}")
+    if cfg.holdout == 1:
+        raise ConfigError("holdout", "expected 0 (none) or K >= 2 (every K-th view held out), got 1: "
+                          "that holds out every view")
+    if cfg.masks and not os.path.isdir(cfg.masks):
+        raise ConfigError("masks", f"expected an existing folder of masks, got {cfg.masks!r}")
     if any(r < 1 or r >= cfg.iters for r in cfg.refine_at):
         raise ConfigError("refine_at", f"expected iterations in [1, {cfg.iters}) (iters {cfg.iters}), "
                           f"got {list(cfg.refine_at)}")
@@ -194,7 +220,7 @@ def add_arguments(parser, defaults: dict | None = None, only=None) -> None:
         if only is not None and f.name not in only:
             continue
         m = f.metadata
-        default = defaults.get(f.name, () if m["kind"] == "ints" else f.default)
+        default = defaults.get(f.name, () if m["kind"] in ("ints", "floats") else f.default)
         shown = {(): "none", "": "none"}.get(default, default) if not isinstance(default, bool) else None
         text = m["help"] + (f" (default: {shown})" if shown is not None else "")
         kw = dict(dest=f.name, default=None, help=text.replace("%", "%%"))
@@ -202,6 +228,8 @@ def add_arguments(parser, defaults: dict | None = None, only=None) -> None:
             kw["action"] = "store_false" if default else "store_true"
         elif m["kind"] == "ints":
             kw.update(type=int, nargs="+", metavar="IT")
+        elif m["kind"] == "floats":
+            kw.update(type=float, nargs=m["count"], metavar="X")
         elif m["kind"] == "choice":
             kw.update(choices=m["choices"])
         else:
@@ -217,7 +245,7 @@ def from_arguments(args, defaults: dict | None = None) -> FitConfig:
     for f in fields(FitConfig):
         v = getattr(args, f.name, None)
         if v is not None:
-            values[f.name] = tuple(v) if f.metadata["kind"] == "ints" else v
+            values[f.name] = tuple(v) if f.metadata["kind"] in ("ints", "floats") else v
     return validate(FitConfig(**values))
 
 
@@ -225,6 +253,7 @@ def as_dict(cfg: FitConfig) -> dict:
     """The options as a JSON-ready dict (``refine_at`` a list)."""
     d = asdict(cfg)
     d["refine_at"] = list(d["refine_at"])
+    d["bbox"] = list(d["bbox"])
     return d
 
 

@@ -1,140 +1,217 @@
 """The references a reconstruction fits: a mesh rendered from a rig of
-cameras, or a folder of masks (and depth) with camera poses.
+cameras, or a folder of masks (and depth) with cameras in one of the
+formats of :mod:`.formats`, brought into the grid's frame.
 
 * :func:`load_reference_mesh`: a mesh file normalised into the grid's box;
-* :func:`load_image_folder`: ``cameras.json`` and its images, each checked
-  (files, sizes, ``fov``, rigid poses: :func:`rigid_transform_problem`);
+* :func:`load_image_folder`: the frames of a folder (:func:`.formats.read_folder`),
+  their masks and depth resampled to the fit's image size (area filtering,
+  :func:`.cameras.area_resample`), the scene frame (:func:`scene_frame`) and
+  the cameras in it (:class:`ImageViews`);
+* :func:`visual_hull_box`: the box of the masks' visual hull, the default
+  scene frame of formats that record none;
 * :func:`check_views`: every view's mask is not empty and its pixel rays
   pass through the grid's box (the object inside it, the poses in
   Mitsuba's axis convention);
-* :func:`render_references`: masks and depth of a mesh from each pose.
+* :func:`render_references`: masks and depth of a mesh from each camera.
+
+The scene frame maps the user's coordinates to the grid's,
+``x_grid = (x - center) * scale``, and back, ``x = x_grid / scale + center``;
+a box ``lo, hi`` maps to a longest side of 1.8 centred at the origin
+(:func:`frame_from_box`), as a reference mesh's bounding box does.
 """
 
 from __future__ import annotations
 
-import json
 import os
+from dataclasses import dataclass
 
 import mitsuba as mi
 import numpy as np
 
 from .. import render as R
 from ..mesh import read_mesh
+from .cameras import Camera, area_resample, resample_depth, rigid_transform_problem  # noqa: F401 (re-exported)
 from .config import RunError
+from .formats import read_folder
 from .progress import poll_interrupt
 
+#: the longest side of the object's box in the grid frame (the box [-1, 1]^3
+#: keeps a margin of 0.1 on each side)
+OBJECT_SIDE = 1.8
 
-def load_reference_mesh(path: str):
+
+def frame_from_box(lo, hi) -> tuple:
+    """``(scale, center)`` mapping the box ``lo, hi`` to a longest side of
+    :data:`OBJECT_SIDE` centred at the origin."""
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    return OBJECT_SIDE / float(np.max(hi - lo)), (lo + hi) / 2
+
+
+def load_reference_mesh(path: str, bbox=None):
     """``(vertices, faces, scale, center)``: the mesh normalised to a longest
-    side of 1.8 centred at the origin (``x_norm = (x - center) * scale``)."""
+    side of 1.8 centred at the origin (``x_norm = (x - center) * scale``), or
+    ``bbox`` (xmin ymin zmin xmax ymax zmax) mapped so where given."""
     try:
         v, f = read_mesh(path, "reference", merge=True)
     except ValueError as e:
         raise RunError(str(e)) from None
-    lo, hi = v.min(0), v.max(0)
-    center = (lo + hi) / 2
-    scale = 1.8 / float(np.max(hi - lo))
+    scale, center = frame_from_box(*(np.reshape(bbox, (2, 3)) if bbox else (v.min(0), v.max(0))))
     return (v - center) * scale, f, scale, center
 
 
-def load_image_folder(path: str, size: int | None = None):
-    """Masks (and optional depth) with poses from ``path/cameras.json``::
+@dataclass
+class ImageViews:
+    """The views of an image folder in the grid frame: ``cameras`` (one per
+    view, at the fit's image size), ``masks`` and ``depths`` (lists of
+    (height, width) arrays, depth None without), ``splits`` ('train', 'val',
+    'test'), the frame (``scale``, ``center``: ``x = x_grid / scale +
+    center``) and the folder's ``format``."""
 
-        {"fov": 40, "views": [{"mask": "m0.png", "depth": "d0.exr", "to_world": [[...4x4...]]}, ...]}
+    cameras: list
+    masks: list
+    depths: list | None
+    splits: list
+    scale: float
+    center: np.ndarray
+    format: str
 
-    ``fov`` is the horizontal field of view in degrees; masks are single- or
-    multi-channel images (first channel used, > 0.5 inside after /255 for
-    8-bit files); depth, if given, is the distance along the pixel ray (0 off
-    the object). Returns ``(fov, [to_world], masks (N, H, W), depth or None)``.
-    """
-    cam = os.path.join(path, "cameras.json")
-    if not os.path.isfile(cam):
-        raise RunError(f"reference: image folder {path} has no cameras.json with the camera poses")
+
+def read_mask(path: str, channel, where: str) -> np.ndarray:
+    """The mask of a frame: channel 'A' (alpha) or the first one, as float32
+    (8- and 16-bit files scaled to [0, 1])."""
     try:
-        with open(cam) as fh:
-            meta = json.load(fh)
-        views = meta["views"]
-        fov = float(meta["fov"])
-    except (ValueError, KeyError, TypeError) as e:
-        raise RunError(f"reference: {cam} is not valid (need 'fov' and 'views'): {e}") from None
-    if not (np.isfinite(fov) and 0.0 < fov < 180.0):
-        raise RunError(f"reference: {cam}: fov: expected the horizontal field of view in degrees, in (0, 180), "
-                       f"got {meta['fov']!r}")
-    if not isinstance(views, list) or not views:
-        raise RunError(f"reference: {cam} lists no views")
-    poses, masks, depths = [], [], []
-    for i, v in enumerate(views):
-        if not isinstance(v, dict) or "to_world" not in v or "mask" not in v:
-            raise RunError(f"reference: view {i} of {cam} needs 'mask' and 'to_world'")
-        try:
-            T = np.asarray(v["to_world"], np.float64)
-        except (TypeError, ValueError):
-            T = np.zeros(0)
-        if T.shape != (4, 4):
-            raise RunError(f"reference: view {i}: to_world must be a 4x4 matrix, got {v['to_world']!r:.60}")
-        problem = rigid_transform_problem(T)
-        if problem:
-            raise RunError(f"reference: view {i}: to_world is not a rigid camera-to-world transform: {problem}")
-        mask_path = os.path.join(path, str(v["mask"]))
-        if not os.path.isfile(mask_path):
-            raise RunError(f"reference: view {i}: mask file {v['mask']!r} not found in {path}")
-        try:
-            img = R.read_exr(mask_path)
-        except ValueError as e:
-            raise RunError(f"reference: view {i}: {e}") from None
-        m = next(iter(img.values()))
-        if masks and m.shape != masks[0].shape:
-            raise RunError(f"reference: view {i} ({v['mask']}) is {m.shape[1]}x{m.shape[0]}, "
-                           f"view 0 is {masks[0].shape[1]}x{masks[0].shape[0]}: all images must match")
-        if m.shape[0] != m.shape[1]:
-            raise RunError(f"reference: view {i} ({v['mask']}) is not square ({m.shape[1]}x{m.shape[0]})")
-        poses.append(T)
-        masks.append(m.astype(np.float32))
-        if "depth" in v:
-            depth_path = os.path.join(path, str(v["depth"]))
-            if not os.path.isfile(depth_path):
-                raise RunError(f"reference: view {i}: depth file {v['depth']!r} not found in {path}")
+        img = R.read_exr(path)
+    except ValueError as e:
+        raise RunError(f"reference: {where}: {e}") from None
+    if channel is None:
+        return next(iter(img.values())).astype(np.float32)
+    if channel not in img:
+        raise RunError(f"reference: {where}: image {path} has no alpha channel to take the mask from "
+                       f"(channels {', '.join(img)}); give each frame a mask_path")
+    return img[channel].astype(np.float32)
+
+
+def load_image_folder(path: str, size: int | None = None, bbox=None, masks: str = "") -> ImageViews:
+    """The views of the image folder ``path`` (any format of
+    :func:`.formats.read_folder`; ``masks``: COLMAP's mask folder), each
+    mask and depth checked against its image's size and resampled to the
+    camera with the longest side ``size`` (default: the images' own),
+    brought into the scene frame: ``bbox`` (xmin ymin zmin xmax ymax zmax)
+    where given, else the box the format records (cameras.json: [-1, 1]^3,
+    IDR: the scale matrix's sphere), else the masks' visual hull
+    (:func:`visual_hull_box`)."""
+    ds = read_folder(path, masks)
+    cams, ms, ds_depth = [], [], []
+    for fr in ds.frames:
+        m = read_mask(fr.mask, fr.mask_channel, fr.where)
+        w, h = fr.source_size
+        if m.shape != (h, w):
+            raise RunError(f"reference: {fr.where}: mask {fr.mask} is {m.shape[1]}x{m.shape[0]}, "
+                           f"its image is {w}x{h}: they must match")
+        cam = fr.camera.resized(size) if size else fr.camera
+        cams.append(cam)
+        ms.append(np.clip(area_resample(m, cam.height, cam.width), 0.0, 1.0))
+        if fr.depth is not None:
             try:
-                d = next(iter(R.read_exr(depth_path).values()))
+                d = next(iter(R.read_exr(fr.depth).values()))
             except ValueError as e:
-                raise RunError(f"reference: view {i}: {e}") from None
-            if d.shape != m.shape:
-                raise RunError(f"reference: view {i}: depth {d.shape} and mask {m.shape} differ in size")
-            depths.append(d.astype(np.float32))
-    if depths and len(depths) != len(masks):
+                raise RunError(f"reference: {fr.where}: {e}") from None
+            if d.shape != (h, w):
+                raise RunError(f"reference: {fr.where}: depth {fr.depth} is {d.shape[1]}x{d.shape[0]}, "
+                               f"its image is {w}x{h}: they must match")
+            ds_depth.append(resample_depth(d, cam.height, cam.width))
+        poll_interrupt()
+    if ds_depth and len(ds_depth) != len(ms):
         raise RunError("reference: give depth for every view or for none")
-    return fov, poses, np.stack(masks), (np.stack(depths) if depths else None)
+    splits = [fr.split for fr in ds.frames]
+    if bbox:
+        box = np.reshape(np.asarray(bbox, np.float64), (2, 3))
+    elif ds.bbox is not None:
+        box = ds.bbox
+    else:
+        train = [i for i, s in enumerate(splits) if s == "train"] or list(range(len(cams)))
+        box = visual_hull_box([cams[i] for i in train], [ms[i] for i in train], path)
+    scale, center = frame_from_box(*box)
+    cams = [c.transformed(scale, center) for c in cams]
+    depths = [d * np.float32(scale) for d in ds_depth] if ds_depth else None
+    return ImageViews(cams, ms, depths, splits, scale, center, ds.format)
 
 
-def rigid_transform_problem(T) -> str:
-    """What keeps the 4x4 matrix ``T`` from being a rigid transform (finite,
-    last row 0 0 0 1, an orthonormal rotation with determinant +1), or ''."""
-    T = np.asarray(T, np.float64)
-    if not np.all(np.isfinite(T)):
-        return "it holds NaN or Inf"
-    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6):
-        return f"its last row is {T[3].tolist()}, expected [0, 0, 0, 1]"
-    Rm = T[:3, :3]
-    if not np.allclose(Rm.T @ Rm, np.eye(3), atol=1e-3):
-        return "its 3x3 part is not a rotation (columns not orthonormal: scaled, sheared or singular)"
-    if np.linalg.det(Rm) < 0:
-        return "its 3x3 part is a reflection (determinant -1)"
-    return ""
+def training_views(splits, holdout: int = 0) -> tuple:
+    """``(train, heldout)`` index arrays of the views: held out are those of
+    another split than 'train' (a transforms file's val and test) and, with
+    ``holdout`` K >= 2, every K-th view (indices K-1, 2K-1, ...)."""
+    i = np.arange(len(splits))
+    held = np.array([s != "train" for s in splits], bool)
+    if holdout >= 2:
+        held |= i % holdout == holdout - 1
+    return i[~held], i[held]
 
 
-def check_views(poses, fov, masks, where: str, box=((-1, -1, -1), (1, 1, 1)), tolerance=0.02) -> None:
+def _axes_meeting_point(cameras) -> np.ndarray:
+    """The point nearest (least squares) to every camera's optical axis."""
+    A, b = np.zeros((3, 3)), np.zeros(3)
+    for c in cameras:
+        T = np.asarray(c.to_world, np.float64)
+        d = T[:3, 2] / np.linalg.norm(T[:3, 2])
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ T[:3, 3]
+    if np.linalg.cond(A) > 1e8:  # parallel axes: a point ahead of the cameras
+        T = np.asarray(cameras[0].to_world, np.float64)
+        return np.mean([c.center for c in cameras], 0) + T[:3, 2]
+    return np.linalg.solve(A, b)
+
+
+def _hull(cameras, masks, lo, hi, n):
+    """Lattice points (n^3 in the box lo, hi) inside every view's mask (in
+    front of the camera, in its image, on a pixel above 0.5)."""
+    axes = [np.linspace(lo[k], hi[k], n) for k in range(3)]
+    p = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    keep = np.ones(len(p), bool)
+    for c, m in zip(cameras, masks):
+        uv, z = c.project(p[keep])
+        ix, iy = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
+        ok = (z > 0) & (ix >= 0) & (iy >= 0) & (ix < m.shape[1]) & (iy < m.shape[0])
+        ok[ok] = m[iy[ok], ix[ok]] > 0.5
+        keep[np.nonzero(keep)[0][~ok]] = False
+    return p[keep], (hi - lo) / (n - 1)
+
+
+def visual_hull_box(cameras, masks, where: str, n: int = 40) -> np.ndarray:
+    """(2, 3) box around the masks' visual hull: lattice points kept where
+    every camera sees them inside its mask, first on an ``n^3`` lattice
+    over a cube around the point nearest to all optical axes (half-side the
+    farthest camera's distance to it), then on an ``n^3`` lattice over that
+    hull's box; the result grown by one lattice cell. RunError where no
+    point survives (the cameras see no common region: another axis
+    convention, or masks that do not match the poses)."""
+    x0 = _axes_meeting_point(cameras)
+    r = max(float(np.max([np.linalg.norm(c.center - x0) for c in cameras])), 1e-9)
+    lo, hi = x0 - r, x0 + r
+    for _ in range(2):
+        pts, cell = _hull(cameras, masks, lo, hi, n)
+        if not len(pts):
+            raise RunError(f"reference: {where}: the cameras see no common region inside all masks (visual hull "
+                           "empty): poses in another axis convention, or masks that do not match them; give --bbox "
+                           "to place the object by hand")
+        lo, hi = pts.min(0) - cell, pts.max(0) + cell
+    return np.stack([lo, hi])
+
+
+def check_views(cameras, masks, where: str, box=((-1, -1, -1), (1, 1, 1)), tolerance=0.02) -> None:
     """RunError unless every view's mask has an inside pixel and the rays of
     its inside pixels pass through the grid's ``box`` (at most ``tolerance``
     of them missing it): otherwise the object is outside the box, or the
     poses follow another axis convention than Mitsuba's (camera looking
-    along its local +z, +y up)."""
+    along its local +z, +y up). ``cameras``: :class:`.cameras.Camera` in the
+    grid frame; ``masks`` one (height, width) array each."""
     lo, hi = np.asarray(box[0], np.float64), np.asarray(box[1], np.float64)
-    size = masks.shape[1]
-    for i, (T, m) in enumerate(zip(poses, masks)):
+    for i, (cam, m) in enumerate(zip(cameras, masks)):
         inside = np.asarray(m).reshape(-1) > 0.5
         if not inside.any():
             raise RunError(f"reference: view {i} of {where}: the mask is empty (no pixel above 0.5)")
-        sensor = mi.load_dict(R.sensor_dict(T, size, fov))
+        sensor = mi.load_dict(cam.sensor_dict())
         ray = R.pixel_rays(sensor)
         o = np.stack([np.asarray(c.numpy(), np.float64) for c in (ray.o.x, ray.o.y, ray.o.z)], 1)[inside]
         d = np.stack([np.asarray(c.numpy(), np.float64) for c in (ray.d.x, ray.d.y, ray.d.z)], 1)[inside]
@@ -144,28 +221,35 @@ def check_views(poses, fov, masks, where: str, box=((-1, -1, -1), (1, 1, 1)), to
         t_far = np.nanmin(np.maximum(t0, t1), axis=1)
         miss = ~((t_far >= np.maximum(t_near, 0.0)) & (t_far > 0))
         if miss.mean() > tolerance:
-            behind = float(np.dot(np.asarray(T)[:3, 2], (lo + hi) / 2 - np.asarray(T)[:3, 3])) <= 0
+            T = np.asarray(cam.to_world)
+            behind = float(np.dot(T[:3, 2], (lo + hi) / 2 - T[:3, 3])) <= 0
             hint = (" the box is behind the camera: cameras.json uses Mitsuba's convention (the camera "
-                    "looks along its local +z); an OpenGL/Blender pose looks down -z"
-                    if behind else " the object is not inside the grid's box [-1, 1]^3 as seen from this camera")
+                    "looks along its local +z); an OpenGL/Blender pose looks down -z (use transforms.json)"
+                    if behind else " the cameras do not see the box: the object is not inside the grid's box "
+                    "[-1, 1]^3 as seen from this camera (check --bbox)")
             raise RunError(f"reference: view {i} of {where}: {100 * miss.mean():.0f} % of the mask's pixels "
                            f"look past the grid's box;{hint}")
 
 
-def render_references(vertices, faces, poses, size, fov, out_dir, spp=64):
-    """Masks and depth of a reference mesh from each pose, written as EXR."""
+def render_references(vertices, faces, views, size=None, fov=None, out_dir=None, spp=64):
+    """Masks and depth of a reference mesh from each view (a
+    :class:`.cameras.Camera`, or a camera-to-world matrix with ``size`` and
+    ``fov``), written as EXR into ``out_dir``; lists of (height, width)
+    arrays."""
+    cams = [v if isinstance(v, Camera) else Camera(np.asarray(v, np.float64), float(fov), int(size), int(size))
+            for v in views]
     os.makedirs(out_dir, exist_ok=True)
-    scene = mi.load_dict(R.mask_scene_dict(R.mesh_shape(vertices, faces), poses, size, fov))
+    scene = mi.load_dict(R.mask_scene_dict(R.mesh_shape(vertices, faces), cams))
     masks, depths = [], []
-    for i in range(len(poses)):
+    for i, c in enumerate(cams):
         m = R.render_mask(scene, i, spp=spp, seed=i).numpy()
         dep, _ = R.render_depth(scene, i)
-        dep = dep.numpy().reshape(size, size)
-        R.write_exr(os.path.join(out_dir, f"view_{i:03d}.exr"), {"mask": m, "depth": dep}, size)
-        masks.append(m)
-        depths.append(dep)
+        dep = dep.numpy().reshape(c.height, c.width)
+        R.write_exr(os.path.join(out_dir, f"view_{i:03d}.exr"), {"mask": m, "depth": dep}, (c.height, c.width))
+        masks.append(m.astype(np.float32))
+        depths.append(dep.astype(np.float32))
         poll_interrupt()
-    return np.stack(masks).astype(np.float32), np.stack(depths).astype(np.float32)
+    return masks, depths
 
 
 # -- losses -------------------------------------------------------------------
