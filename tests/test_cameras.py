@@ -427,3 +427,25 @@ def test_fits_from_each_format_agree(rendered, tmp_path):
         assert rep["mask_iou"] > 0.7 and rep["heldout_views"] == [4] and rep["heldout_mask_iou"] > 0.5, fmt
     for fmt, cd in cds.items():
         assert cd < 1.25 * cds["cameras.json"], cds
+
+
+def test_depth_follows_the_frame_and_the_image_size(tmp_path):
+    """Depth (distance along the pixel ray) is scaled with the scene frame
+    and resampled with the mask: the distance from the camera to the object
+    in the grid frame."""
+    cams = _cameras()[:2]
+    v, f = _object()
+    masks, depths = render_references(v, f, cams, out_dir=str(tmp_path / "refs"), spp=4)
+    views = []
+    for i, (c, m, d) in enumerate(zip(cams, masks, depths)):
+        R.write_exr(str(tmp_path / f"m{i}.exr"), {"Y": m}, m.shape)
+        R.write_exr(str(tmp_path / f"d{i}.exr"), {"Y": d}, d.shape)
+        views.append({"mask": f"m{i}.exr", "depth": f"d{i}.exr", "to_world": np.asarray(c.to_world).tolist()})
+    (tmp_path / "cameras.json").write_text(json.dumps({"fov": cams[0].fov, "views": views}))
+    out = load_image_folder(str(tmp_path), size=20, bbox=[-2, -2, -2, 2, 2, 2])
+    for c, d, got in zip(out.cameras, depths, out.depths):
+        assert got.shape == (c.height, c.width)
+        hit = got > 0
+        dist = 0.45 * np.linalg.norm(CENTER - cams[0].center)  # about the camera's distance to the object
+        assert hit.any() and np.all(np.abs(got[hit] - dist) < 0.45 * 1.0)
+        assert abs(np.median(got[hit]) - 0.45 * np.median(d[d > 0])) < 0.05
