@@ -170,15 +170,19 @@ def read_views(path: str) -> list:
         frame = meta.get("frame") or {"scale": 1.0, "center": [0.0, 0.0, 0.0]}
         scale, center = float(frame["scale"]), np.asarray(frame["center"], np.float64).reshape(3)
         poses = [np.asarray(v["to_world"], np.float64).reshape(4, 4) for v in meta["views"]]
-    except (OSError, ValueError, KeyError, TypeError) as e:
+        # per view (runs of image folders): its own fov and film aspect
+        fovs = [float(v.get("fov", fov)) for v in meta["views"]]
+        aspects = [float(v["width"]) / float(v["height"]) if "width" in v and "height" in v else 1.0
+                   for v in meta["views"]]
+    except (OSError, ValueError, KeyError, TypeError, ZeroDivisionError) as e:
         raise ViewError(f"{path} is not a valid views.json ({e})") from None
     if not (np.isfinite(scale) and scale > 0):
         raise ViewError(f"{path}: frame scale must be > 0, got {scale}")
     cams = []
-    for T in poses:
+    for T, f, a in zip(poses, fovs, aspects):
         M = T.copy()
         M[:3, 3] = T[:3, 3] / scale + center  # rotations are unchanged by a uniform scale
-        cams.append(Camera(fov, M))
+        cams.append(Camera(f, M, a))
     return cams
 
 

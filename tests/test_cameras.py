@@ -425,6 +425,7 @@ def test_fits_from_each_format_agree(rendered, tmp_path):
         tm = trimesh.load(str(tmp_path / f"out_{fmt}" / "mesh.ply"), process=False)
         cds[fmt] = mesh_metrics(np.asarray(tm.vertices), np.asarray(tm.faces), ov, of, n_points=20000)["cd"]
         assert rep["mask_iou"] > 0.7 and rep["heldout_views"] == [4] and rep["heldout_mask_iou"] > 0.5, fmt
+    print("Chamfer distance by format:", cds)  # shown with pytest -s
     for fmt, cd in cds.items():
         assert cd < 1.25 * cds["cameras.json"], cds
 
@@ -449,3 +450,31 @@ def test_depth_follows_the_frame_and_the_image_size(tmp_path):
         dist = 0.45 * np.linalg.norm(CENTER - cams[0].center)  # about the camera's distance to the object
         assert hit.any() and np.all(np.abs(got[hit] - dist) < 0.45 * 1.0)
         assert abs(np.median(got[hit]) - 0.45 * np.median(d[d > 0])) < 0.05
+
+
+def test_cli_fit_of_a_transforms_folder_reports_held_out_views(rendered, tmp_path, capsys):
+    """`mi-flexicubes fit` on a transforms folder with splits: the summary
+    with heldout_mask_iou; views.json with each view's own camera."""
+    from mi_flexicubes.cli import main
+
+    cams, masks = rendered
+    data = tmp_path / "data"
+    data.mkdir()
+    write_transforms(data, cams, masks, splits=["train", "train", "test", "train", "val"])
+    out = tmp_path / "out"
+    rc = main(["fit", str(data), "--out", str(out), "--res", "12", "--iters", "4", "--image-size", "32",
+               "--batch", "2", "--spp", "2", "--snapshot-every", "0", "--min-iou", "0"])
+    printed = capsys.readouterr().out
+    assert rc == 0
+    summary = json.loads(printed[printed.index("{"):printed.index("}") + 1])
+    report = json.loads((out / "metrics.json").read_text())
+    assert summary["heldout_mask_iou"] == report["heldout_mask_iou"]
+    # the frames in the order of the files: train (cameras 0, 1, 3), val (4), test (2)
+    assert report["heldout_views"] == [3, 4] and 0.0 <= report["heldout_mask_iou"] <= 1.0
+    views = json.loads((out / "views.json").read_text())["views"]
+    assert [v["split"] for v in views] == ["train", "train", "train", "val", "test"]
+    assert [v["heldout"] for v in views] == [False, False, False, True, True]
+    assert (views[1]["width"], views[1]["height"]) == (32, 21)
+    assert views[1]["principal_point_offset_x"] == pytest.approx(0.06)
+    # the frame maps the grid back to the data's coordinates (the visual hull's box around the object)
+    assert np.allclose(report["frame"]["center"], CENTER, atol=0.3)
