@@ -308,6 +308,22 @@ def test_default_frame_is_the_visual_hull(rendered, tmp_path):
     assert np.abs(g).max() < 0.95  # the object inside the grid's box, with a margin
 
 
+def test_bbox_places_a_reference_mesh(tmp_path):
+    import trimesh
+
+    from mi_flexicubes.recon.references import load_reference_mesh
+
+    v, f = _object()
+    path = tmp_path / "ellipsoid.ply"
+    trimesh.Trimesh(v, f, process=False).export(path)
+    _, _, scale, center = load_reference_mesh(str(path))
+    lo, hi = v.min(0), v.max(0)
+    assert scale == pytest.approx(1.8 / np.max(hi - lo)) and np.allclose(center, (lo + hi) / 2)
+    g, _, scale, center = load_reference_mesh(str(path), bbox=(-1, -2, -1, 3, 2, 1))
+    assert scale == pytest.approx(1.8 / 4) and np.allclose(center, [1, 0, 0])
+    assert np.allclose(g, (v - [1, 0, 0]) * 0.45)
+
+
 def test_splits_and_holdout(rendered, tmp_path):
     cams, masks = rendered
     write_transforms(tmp_path, cams, masks, splits=["train", "test", "train", "val", "train"])
@@ -404,8 +420,8 @@ def test_unknown_folder(tmp_path):
 def test_fits_from_each_format_agree(rendered, tmp_path):
     """The same views through each format fit to the same mesh metric (the
     formats' files differ only by 8-bit quantisation of the masks): Chamfer
-    distance to the object within 25 % of the direct path's (cameras.json
-    with its EXR masks)."""
+    distance to the object, in the data's coordinates, within 10 % of the
+    direct path's (cameras.json with its EXR masks; measured: within 4 %)."""
     from mi_flexicubes.fit import fit
     from mi_flexicubes.metrics import mesh_metrics
 
@@ -427,7 +443,7 @@ def test_fits_from_each_format_agree(rendered, tmp_path):
         assert rep["mask_iou"] > 0.7 and rep["heldout_views"] == [4] and rep["heldout_mask_iou"] > 0.5, fmt
     print("Chamfer distance by format:", cds)  # shown with pytest -s
     for fmt, cd in cds.items():
-        assert cd < 1.25 * cds["cameras.json"], cds
+        assert abs(cd - cds["cameras.json"]) < 0.1 * cds["cameras.json"], cds
 
 
 def test_depth_follows_the_frame_and_the_image_size(tmp_path):

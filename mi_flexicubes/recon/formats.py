@@ -293,7 +293,9 @@ def quaternion_matrix(qw, qx, qy, qz) -> np.ndarray:
 def _colmap_text(model_dir: str):
     cams, imgs = {}, []
     path = os.path.join(model_dir, "cameras.txt")
-    for n, line in enumerate(open(path).read().splitlines()):
+    with open(path) as fh:
+        text = fh.read()
+    for n, line in enumerate(text.splitlines()):
         parts = line.split()
         if not parts or parts[0].startswith("#"):
             continue
@@ -304,7 +306,8 @@ def _colmap_text(model_dir: str):
         except ValueError:
             raise RunError(f"reference: {path} line {n + 1}: CAMERA_ID, WIDTH and HEIGHT must be integers") from None
     path = os.path.join(model_dir, "images.txt")
-    lines = [ln for ln in open(path).read().splitlines() if not ln.startswith("#")]
+    with open(path) as fh:
+        lines = [ln for ln in fh.read().splitlines() if not ln.startswith("#")]
     i = 0
     while i < len(lines):
         parts = lines[i].split()
@@ -327,7 +330,8 @@ def _colmap_text(model_dir: str):
 def _colmap_binary(model_dir: str):
     cams, imgs = {}, []
     path = os.path.join(model_dir, "cameras.bin")
-    data = open(path, "rb").read()
+    with open(path, "rb") as fh:
+        data = fh.read()
     try:
         (n,), off = struct.unpack_from("<Q", data, 0), 8
         for _ in range(n):
@@ -340,7 +344,8 @@ def _colmap_binary(model_dir: str):
             off += 8 * k
             cams[cid] = (name, w, h, params, f"camera {cid} of {path}")
         path = os.path.join(model_dir, "images.bin")
-        data = open(path, "rb").read()
+        with open(path, "rb") as fh:
+            data = fh.read()
         (n,), off = struct.unpack_from("<Q", data, 0), 8
         for _ in range(n):
             iid, qw, qx, qy, qz, tx, ty, tz, cid = struct.unpack_from("<i7di", data, off)
