@@ -163,7 +163,7 @@ class Reconstruction:
             self.cameras, self.splits = views.cameras, views.splits
             self.ref_mask, self.ref_depth = views.masks, views.depths
             self.scale, self.center = views.scale, views.center
-            check_views(self.cameras, self.ref_mask, reference)
+            check_views(self.cameras, self.ref_mask, reference, names=views.names)
         else:
             v, f, self.scale, self.center = load_reference_mesh(reference, cfg.bbox or None)
             self.ref_mesh = (v, f)

@@ -381,8 +381,10 @@ def test_cameras_that_do_not_see_the_box(rendered, tmp_path):
 
     _transforms(tmp_path, rendered, lambda meta: None)
     views = load_image_folder(str(tmp_path), bbox=[5, 5, 5, 6, 6, 6])  # the box far from the object
-    with pytest.raises(RunError, match="view 0 of .*look past the grid's box"):
+    with pytest.raises(RunError, match="view 0 of .*look past the grid's box.*check --bbox"):
         check_views(views.cameras, views.masks, str(tmp_path))
+    with pytest.raises(RunError, match=r"frame 0 of .*transforms.json: .*look past the grid's box"):
+        check_views(views.cameras, views.masks, str(tmp_path), names=views.names)
 
 
 def test_colmap_errors(rendered, tmp_path):

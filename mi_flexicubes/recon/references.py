@@ -65,7 +65,8 @@ class ImageViews:
     view, at the fit's image size), ``masks`` and ``depths`` (lists of
     (height, width) arrays, depth None without), ``splits`` ('train', 'val',
     'test'), the frame (``scale``, ``center``: ``x = x_grid / scale +
-    center``) and the folder's ``format``."""
+    center``), the folder's ``format`` and each view's file and frame
+    (``names``, for messages)."""
 
     cameras: list
     masks: list
@@ -74,6 +75,7 @@ class ImageViews:
     scale: float
     center: np.ndarray
     format: str
+    names: list | None = None
 
 
 def read_mask(path: str, channel, where: str) -> np.ndarray:
@@ -112,6 +114,10 @@ def load_image_folder(path: str, size: int | None = None, bbox=None, masks: str 
         cams.append(cam)
         ms.append(np.clip(area_resample(m, cam.height, cam.width), 0.0, 1.0))
         if fr.depth is not None:
+            if not fr.depth.lower().endswith(".exr"):
+                raise RunError(f"reference: {fr.where}: depth {fr.depth}: expected an EXR of the distance along "
+                               "each pixel ray (0 off the object); integer depth images (e.g. 16-bit PNG in "
+                               "millimetres) must be converted first")
             try:
                 d = next(iter(R.read_exr(fr.depth).values()))
             except ValueError as e:
@@ -134,7 +140,7 @@ def load_image_folder(path: str, size: int | None = None, bbox=None, masks: str 
     scale, center = frame_from_box(*box)
     cams = [c.transformed(scale, center) for c in cams]
     depths = [d * np.float32(scale) for d in ds_depth] if ds_depth else None
-    return ImageViews(cams, ms, depths, splits, scale, center, ds.format)
+    return ImageViews(cams, ms, depths, splits, scale, center, ds.format, [fr.where for fr in ds.frames])
 
 
 def training_views(splits, holdout: int = 0) -> tuple:
@@ -199,18 +205,20 @@ def visual_hull_box(cameras, masks, where: str, n: int = 40) -> np.ndarray:
     return np.stack([lo, hi])
 
 
-def check_views(cameras, masks, where: str, box=((-1, -1, -1), (1, 1, 1)), tolerance=0.02) -> None:
+def check_views(cameras, masks, where: str, box=((-1, -1, -1), (1, 1, 1)), tolerance=0.02, names=None) -> None:
     """RunError unless every view's mask has an inside pixel and the rays of
     its inside pixels pass through the grid's ``box`` (at most ``tolerance``
     of them missing it): otherwise the object is outside the box, or the
     poses follow another axis convention than Mitsuba's (camera looking
     along its local +z, +y up). ``cameras``: :class:`.cameras.Camera` in the
-    grid frame; ``masks`` one (height, width) array each."""
+    grid frame; ``masks`` one (height, width) array each; ``names`` how
+    messages name each view (default: 'view i of where')."""
     lo, hi = np.asarray(box[0], np.float64), np.asarray(box[1], np.float64)
     for i, (cam, m) in enumerate(zip(cameras, masks)):
+        name = names[i] if names else f"view {i} of {where}"
         inside = np.asarray(m).reshape(-1) > 0.5
         if not inside.any():
-            raise RunError(f"reference: view {i} of {where}: the mask is empty (no pixel above 0.5)")
+            raise RunError(f"reference: {name}: the mask is empty (no pixel above 0.5)")
         sensor = mi.load_dict(cam.sensor_dict())
         ray = R.pixel_rays(sensor)
         o = np.stack([np.asarray(c.numpy(), np.float64) for c in (ray.o.x, ray.o.y, ray.o.z)], 1)[inside]
@@ -223,11 +231,12 @@ def check_views(cameras, masks, where: str, box=((-1, -1, -1), (1, 1, 1)), toler
         if miss.mean() > tolerance:
             T = np.asarray(cam.to_world)
             behind = float(np.dot(T[:3, 2], (lo + hi) / 2 - T[:3, 3])) <= 0
-            hint = (" the box is behind the camera: cameras.json uses Mitsuba's convention (the camera "
-                    "looks along its local +z); an OpenGL/Blender pose looks down -z (use transforms.json)"
+            hint = (" the box is behind the camera: the object is not where the box was placed (check --bbox), "
+                    "or the poses follow another axis convention (cameras.json uses Mitsuba's: the camera "
+                    "looks along its local +z; an OpenGL/Blender pose looks down -z: use transforms.json)"
                     if behind else " the cameras do not see the box: the object is not inside the grid's box "
                     "[-1, 1]^3 as seen from this camera (check --bbox)")
-            raise RunError(f"reference: view {i} of {where}: {100 * miss.mean():.0f} % of the mask's pixels "
+            raise RunError(f"reference: {name}: {100 * miss.mean():.0f} % of the mask's pixels "
                            f"look past the grid's box;{hint}")
 
 
