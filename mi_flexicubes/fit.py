@@ -81,7 +81,8 @@ from .recon.losses import sign_regularizer, trilinear  # noqa: F401  (also reach
 from .recon.progress import Progress, deferred_interrupts, poll_interrupt
 from .recon.cameras import Camera
 from .recon.references import (check_views, load_image_folder, load_reference_mesh,  # noqa: F401
-                               render_references, rigid_transform_problem, training_views)
+                               mask_iou, render_references, rigid_transform_problem,
+                               training_views)
 from .recon.rundir import (adam_moments, atomic_json, atomic_savez, checkpoint_iterations, file_digest,
                            set_adam_moments)
 from .recon.config import (DEPTH_LOSSES, OUTPUT_OPTIONS, SDF_LOSSES, ConfigError, FitConfig,  # noqa: F401
@@ -682,12 +683,7 @@ class Reconstruction:
 
     def _mask_iou(self, views):
         """The mean mask IoU of the scene's current mesh on ``views``."""
-        ious = []
-        for i in (int(j) for j in views):
-            m = R.render_mask(self.scene, i, spp=16, seed=1000 + i).numpy() > 0.5
-            r = self.ref_mask[i] > 0.5
-            ious.append(float((m & r).sum() / max((m | r).sum(), 1)))
-        return float(np.mean(ious))
+        return mask_iou(self.scene, self.ref_mask, views)
 
     def _write_renders(self, mesh=None):
         """``renders/view_NNN.png`` (per view: reference and reconstruction

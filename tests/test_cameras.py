@@ -496,3 +496,18 @@ def test_cli_fit_of_a_transforms_folder_reports_held_out_views(rendered, tmp_pat
     assert views[1]["principal_point_offset_x"] == pytest.approx(0.06)
     # the frame maps the grid back to the data's coordinates (the visual hull's box around the object)
     assert np.allclose(report["frame"]["center"], CENTER, atol=0.3)
+
+
+def test_mask_iou_of_held_out_views(rendered):
+    from mi_flexicubes.recon.references import mask_iou
+
+    cams, masks = rendered
+    v, f = _object()
+    scene = mi.load_dict(R.mask_scene_dict(R.mesh_shape(v, f), cams))
+    assert mask_iou(scene, masks, [1, 4]) > 0.97  # its own masks
+    shifted = [np.roll(m, m.shape[1] // 4, axis=1) for m in masks]
+    own = mask_iou(scene, shifted, [1, 4])
+    assert own < 0.8
+    truth = [float(((np.roll(m, m.shape[1] // 4, axis=1) > 0.5) & (m > 0.5)).sum()
+                   / ((np.roll(m, m.shape[1] // 4, axis=1) > 0.5) | (m > 0.5)).sum()) for m in masks]
+    assert own == pytest.approx(np.mean([truth[1], truth[4]]), abs=0.03)

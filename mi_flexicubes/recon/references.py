@@ -12,7 +12,9 @@ formats of :mod:`.formats`, brought into the grid's frame.
 * :func:`check_views`: every view's mask is not empty and its pixel rays
   pass through the grid's box (the object inside it, the poses in
   Mitsuba's axis convention);
-* :func:`render_references`: masks and depth of a mesh from each camera.
+* :func:`render_references`: masks and depth of a mesh from each camera;
+* :func:`training_views` (the views trained on and held out) and
+  :func:`mask_iou` (the score of a scene's renders on some views).
 
 The scene frame maps the user's coordinates to the grid's,
 ``x_grid = (x - center) * scale``, and back, ``x = x_grid / scale + center``;
@@ -152,6 +154,19 @@ def training_views(splits, holdout: int = 0) -> tuple:
     if holdout >= 2:
         held |= i % holdout == holdout - 1
     return i[~held], i[held]
+
+
+def mask_iou(scene, masks, views, spp: int = 16) -> float:
+    """The mean over ``views`` (sensor indices of ``scene``) of the IoU of
+    the rendered mask (``spp`` samples per pixel, above 0.5) and the
+    reference mask ``masks[i]`` (above 0.5): the training views' score, and
+    the held-out views' (``heldout_mask_iou``)."""
+    ious = []
+    for i in (int(j) for j in views):
+        m = R.render_mask(scene, i, spp=spp, seed=1000 + i).numpy() > 0.5
+        r = np.asarray(masks[i]) > 0.5
+        ious.append(float((m & r).sum() / max((m | r).sum(), 1)))
+    return float(np.mean(ious)) if ious else float("nan")
 
 
 def _axes_meeting_point(cameras) -> np.ndarray:
