@@ -511,3 +511,52 @@ def test_mask_iou_of_held_out_views(rendered):
     truth = [float(((np.roll(m, m.shape[1] // 4, axis=1) > 0.5) & (m > 0.5)).sum()
                    / ((np.roll(m, m.shape[1] // 4, axis=1) > 0.5) | (m > 0.5)).sum()) for m in masks]
     assert own == pytest.approx(np.mean([truth[1], truth[4]]), abs=0.03)
+
+
+def test_nerf_synthetic_camera_angle_x(rendered, tmp_path):
+    """NeRF-synthetic's own form: one camera_angle_x (radians), file paths
+    without extension, RGBA images: the same pixels as the cameras'."""
+    cams, masks = rendered
+    (tmp_path / "train").mkdir()
+    frames = []
+    for i in (0, 3):
+        _write_png(tmp_path / "train" / f"r_{i}.png", [masks[i]] * 3 + [masks[i]])
+        frames.append({"file_path": f"./train/r_{i}",
+                       "transform_matrix": (np.asarray(cams[i].to_world) @ OPENGL_TO_MITSUBA).tolist()})
+    angle = float(np.radians(cams[0].fov))
+    (tmp_path / "transforms_train.json").write_text(json.dumps({"camera_angle_x": angle, "frames": frames}))
+    ds = read_folder(str(tmp_path))
+    pts = _points()
+    for fr, i in zip(ds.frames, (0, 3)):
+        assert fr.mask_channel == "A" and fr.split == "train"
+        assert np.allclose(fr.camera.project(pts)[0], cams[i].project(pts)[0], atol=1e-4)
+
+
+def test_colmap_non_square_pixels_round_trip(rendered, tmp_path):
+    """A sensor with pixels twice as tall as wide (fy = fx / 2): its images,
+    half as many rows, are resampled back to square pixels, matching the
+    square-pixel camera's render."""
+    cams, masks = rendered
+    c, m = cams[0], masks[0]  # 40 x 40, square pixels
+    squashed = area_resample(m, c.height // 2, c.width)
+    cx, cy = c.principal_point
+    model = tmp_path / "sparse" / "0"
+    model.mkdir(parents=True)
+    (tmp_path / "images").mkdir()
+    (tmp_path / "masks").mkdir()
+    _write_png(tmp_path / "images" / "a.png", [squashed] * 3)
+    _write_png(tmp_path / "masks" / "a.png.png", [squashed])
+    (model / "cameras.txt").write_text(f"1 PINHOLE {c.width} {c.height // 2} {c.focal!r} {c.focal / 2!r} "
+                                       f"{cx!r} {cy / 2!r}\n")
+    w2c = np.linalg.inv(np.asarray(c.to_world) @ OPENCV_TO_MITSUBA)
+    q = _rotation_quaternion(w2c[:3, :3])
+    (model / "images.txt").write_text(f"1 {' '.join(map(repr, map(float, q)))} "
+                                      f"{' '.join(map(repr, map(float, w2c[:3, 3])))} 1 a.png\n\n")
+    views = load_image_folder(str(tmp_path), bbox=[-2, -2, -2, 2, 2, 2])
+    got = views.masks[0]
+    assert got.shape == m.shape
+    pts = _points()
+    assert np.allclose(views.cameras[0].project((pts - views.center) * views.scale)[0], c.project(pts)[0],
+                       atol=1e-4)
+    a, b = got > 0.5, m > 0.5
+    assert (a & b).sum() / (a | b).sum() > 0.9

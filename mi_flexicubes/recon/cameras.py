@@ -89,13 +89,13 @@ class Camera:
     @property
     def focal(self) -> float:
         """The focal length in pixels (both axes)."""
-        return 0.5 * self.width / np.tan(np.radians(self.fov) / 2)
+        return float(0.5 * self.width / np.tan(np.radians(self.fov) / 2))
 
     @property
     def principal_point(self) -> tuple:
         """``(cx, cy)`` in pixels (pixel centres at +0.5)."""
-        return (self.width * (0.5 - self.principal_point_offset_x),
-                self.height * (0.5 - self.principal_point_offset_y))
+        return (float(self.width * (0.5 - self.principal_point_offset_x)),
+                float(self.height * (0.5 - self.principal_point_offset_y)))
 
     @property
     def center(self) -> np.ndarray:
