@@ -37,11 +37,13 @@ class Loop:
     against the reference masks ``ref_mask`` (views, H, W) and depth
     ``ref_depth`` (or None: masks only), one sensor of ``scene`` per view,
     with the options ``cfg`` and the SDF loss ``sdf_loss``
-    (:class:`~.losses.SDFLoss`, or None)."""
+    (:class:`~.losses.SDFLoss`, or None); each step draws its views from
+    ``train`` (sensor indices; default all: held-out views are never drawn)."""
 
-    def __init__(self, scene, shape, cfg, ref_mask, ref_depth=None, sdf_loss=None):
+    def __init__(self, scene, shape, cfg, ref_mask, ref_depth=None, sdf_loss=None, train=None):
         self.scene, self.shape, self.cfg, self.sdf_loss = scene, shape, cfg, sdf_loss
-        self.n_views = len(ref_mask)
+        self.train = np.arange(len(ref_mask)) if train is None else np.asarray(train, np.int64)
+        self.n_views = len(self.train)
         #: the optimised parameters' keys in ``mi.traverse(scene)``
         self.keys = [self.key(k) for k in PARAMS]
         self.ref_mask_t = [mi.Float(np.asarray(m).ravel()) for m in ref_mask]
@@ -129,7 +131,7 @@ class Loop:
         random views (differentiable) and its mask and depth terms' values."""
         cfg = self.cfg
         vb = self.shape.vertex_buffer()  # differentiable in the parameters; the renders use it
-        views = rng.choice(self.n_views, size=min(cfg.batch, self.n_views), replace=False)
+        views = self.train[rng.choice(self.n_views, size=min(cfg.batch, self.n_views), replace=False)]
         l_mask = l_depth = 0.0
         loss = mi.Float(0.0)
         for view in views:

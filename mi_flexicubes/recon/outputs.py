@@ -13,7 +13,7 @@
 
 The functions over the run state take ``run``, a
 :class:`~mi_flexicubes.recon.run.Reconstruction` (they read its ``cfg``,
-``out``, ``shape``, ``scene``, ``params``, ``poses``, ``fov``, ``size``,
+``out``, ``shape``, ``scene``, ``params``, ``cameras``, ``train``, ``heldout``,
 ``ref_mask``, ``ref_depth``, ``ref_mesh``, ``closed``, ``scale``, ``center``
 and ``loop``); the others name what they need.
 """
@@ -25,9 +25,9 @@ import os
 import drjit as dr
 import numpy as np
 
-from .. import render as R
 from .config import as_dict
 from .loop import HISTORY_COLUMNS
+from .references import mask_iou
 from .rundir import atomic_json
 
 #: the least height of the pictures in ``renders/``; the most frames of ``evolution.png``
@@ -42,16 +42,20 @@ def frame(scale, center) -> dict:
             "to_reference": "x_reference = x_grid / scale + center"}
 
 
-def write_views(path, fov, size, poses, grid_frame: dict, images=None) -> None:
-    """``views.json`` at ``path``: the cameras of a run (field of view in
-    degrees, image size, camera-to-world matrices in Mitsuba's convention
-    and in the grid frame, ``grid_frame`` from :func:`frame`) and, where
-    given, each view's reference image (``images``, paths relative to the
-    run folder)."""
+def write_views(path, cameras, splits, heldout, grid_frame: dict, images=None) -> None:
+    """``views.json`` at ``path``: the cameras of a run (each one's
+    camera-to-world matrix in Mitsuba's convention and in the grid frame,
+    ``grid_frame`` from :func:`frame`; field of view in degrees, film size,
+    principal point offset: :meth:`.cameras.Camera.as_json`), its split and
+    whether it was held out of training, and, where given, each view's
+    reference image (``images``, paths relative to the run folder); ``fov``
+    and ``size`` at the top: the first view's."""
+    held = set(int(i) for i in heldout)
     atomic_json(path, {
-        "fov": float(fov), "size": int(size), "frame": grid_frame,
-        "views": [{"to_world": np.asarray(T, float).tolist(), **({"reference": images[i]} if images else {})}
-                  for i, T in enumerate(poses)]})
+        "fov": float(cameras[0].fov), "size": int(max(cameras[0].width, cameras[0].height)), "frame": grid_frame,
+        "views": [{**c.as_json(), "split": splits[i], "heldout": i in held,
+                   **({"reference": images[i]} if images else {})}
+                  for i, c in enumerate(cameras)]})
 
 
 def write_snapshot(out, it: int, shape, scale, center) -> str:
@@ -125,17 +129,6 @@ def write_tets(path, shape, sdf, scale, center) -> dict:
             "inverted_as_extracted": tm.num_inverted, "inverted_after_untangle": tu.num_inverted}
 
 
-def mask_iou(scene, ref_mask) -> float:
-    """The mean over the views of the IoU of the scene's mask (16 spp,
-    thresholded at 0.5) and the reference's (``ref_mask`` (views, H, W))."""
-    ious = []
-    for i in range(len(ref_mask)):
-        m = R.render_mask(scene, i, spp=16, seed=1000 + i).numpy() > 0.5
-        r = np.asarray(ref_mask[i]) > 0.5
-        ious.append(float((m & r).sum() / max((m | r).sum(), 1)))
-    return float(np.mean(ious))
-
-
 def write_renders(run, mesh=None) -> None:
     """``renders/view_NNN.png`` (per view: reference and reconstruction
     shaded, mask difference, depth error; at least :data:`PICTURE_SIZE`
@@ -149,11 +142,13 @@ def write_renders(run, mesh=None) -> None:
     v, f = (np.asarray(a) for a in mesh)
     d = os.path.join(run.out, "renders")
     os.makedirs(d, exist_ok=True)
-    size = max(PICTURE_SIZE, int(run.size))
     fit_caster = P._Caster(v, f)
     ref_caster = None if run.ref_mesh is None else P._Caster(*run.ref_mesh)
-    for i, T in enumerate(run.poses):
-        img = P.view_panels((v, f), T, run.fov, size, ref_mesh=run.ref_mesh, ref_mask=run.ref_mask[i],
+    for i, cam in enumerate(run.cameras):
+        if cam.width != cam.height or cam.principal_point_offset_x or cam.principal_point_offset_y:
+            continue  # the panels draw square, centred cameras only
+        size = max(PICTURE_SIZE, int(cam.width))
+        img = P.view_panels((v, f), cam.to_world, cam.fov, size, ref_mesh=run.ref_mesh, ref_mask=run.ref_mask[i],
                             ref_depth=None if run.ref_depth is None else run.ref_depth[i],
                             title=f"view {i}", fit_caster=fit_caster, ref_caster=ref_caster)
         P.write_png(os.path.join(d, f"view_{i:03d}.png"), img)
@@ -191,7 +186,8 @@ def finish(run) -> dict:
     v = v / run.scale + run.center
     write_mesh(out, v, f)
     write_renders(run, ((v - run.center) * run.scale, f))
-    iou = mask_iou(run.scene, run.ref_mask)
+    iou = mask_iou(run.scene, run.ref_mask, run.train)
+    heldout_iou = mask_iou(run.scene, run.ref_mask, run.heldout) if len(run.heldout) else None
     set_mesh(shape, run.params, training=True)
     history = run.loop.history
     report = {"iterations": cfg.iters, "history_columns": list(HISTORY_COLUMNS),
@@ -204,6 +200,9 @@ def finish(run) -> dict:
         report["metrics"] = mesh_metrics((v - run.center) * run.scale, f, rv, rf) if len(f) else None
         report["reference_closed"] = run.closed
     report["mask_iou"] = iou
+    if heldout_iou is not None:
+        report["heldout_mask_iou"] = heldout_iou
+        report["heldout_views"] = [int(i) for i in run.heldout]
     report["frame"] = frame(run.scale, run.center)
     # a fit this far from the training views is no result: the inputs are
     # wrong (poses, masks) or the optimisation diverged

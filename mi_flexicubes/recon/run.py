@@ -15,7 +15,6 @@ from __future__ import annotations
 import os
 
 import mitsuba as mi
-import numpy as np
 
 from .. import render as R
 from ..grid import Grid, check_memory
@@ -25,7 +24,9 @@ from .config import ConfigError, FitConfig, RunError, validate
 from .loop import Loop
 from .losses import SDFLoss
 from .progress import deferred_interrupts
-from .references import check_views, load_image_folder, load_reference_mesh, render_references
+from .cameras import Camera
+from .references import (check_views, load_image_folder, load_reference_mesh, render_references,
+                         training_views)
 from .rundir import RunFolder, load_checkpoint, restore_optimizer, run_identity, save_checkpoint
 
 
@@ -47,7 +48,9 @@ class Reconstruction:
     :class:`RunError` (one line) for what keeps it from starting; a start
     that fails leaves a folder that was new or empty as it was. Use :func:`fit`.
 
-    The references: ``poses``, ``fov``, ``size``, ``ref_mask``,
+    The references: ``cameras`` (:class:`~.cameras.Camera`, one per view;
+    ``poses`` and ``fov`` from them), ``splits``, ``train`` / ``heldout``
+    (view indices), ``ref_mask``,
     ``ref_depth``, ``ref_mesh`` (in the grid frame, or None), ``closed``,
     ``scale``, ``center`` (:meth:`frame`). The optimisation: ``scene``,
     ``shape``, ``loop`` (:class:`~.loop.Loop`: ``opt``, ``params``,
@@ -87,20 +90,23 @@ class Reconstruction:
         self.ref_mesh = None
         self.closed = False
         if os.path.isdir(reference):
-            fov, poses, masks, depths = load_image_folder(reference)
-            self.fov, self.poses = fov, poses
-            self.size = masks.shape[1]
-            self.ref_mask, self.ref_depth = masks, depths
-            self.scale, self.center = 1.0, np.zeros(3)
-            check_views(poses, fov, masks, reference)
+            views = load_image_folder(reference, cfg.image_size, cfg.bbox or None, cfg.masks)
+            self.cameras, self.splits = views.cameras, views.splits
+            self.ref_mask, self.ref_depth = views.masks, views.depths
+            self.scale, self.center = views.scale, views.center
+            check_views(self.cameras, self.ref_mask, reference, names=views.names)
         else:
-            v, f, self.scale, self.center = load_reference_mesh(reference)
+            v, f, self.scale, self.center = load_reference_mesh(reference, cfg.bbox or None)
             self.ref_mesh = (v, f)
             self.closed = is_closed(v, f)
-            self.fov, self.size = float(rig["fov"]), cfg.image_size
-            self.poses = R.fibonacci_views(cfg.views, float(rig["distance"]), rig.get("up", (0, 1, 0)))
+            self.cameras = [Camera(T, float(rig["fov"]), cfg.image_size, cfg.image_size) for T in
+                            R.fibonacci_views(cfg.views, float(rig["distance"]), rig.get("up", (0, 1, 0)))]
+            self.splits = ["train"] * len(self.cameras)
             self.ref_mask, self.ref_depth = render_references(
-                v, f, self.poses, self.size, self.fov, os.path.join(out, "references"))
+                v, f, self.cameras, out_dir=os.path.join(out, "references"))
+        self.train, self.heldout = training_views(self.splits, cfg.holdout)
+        if not len(self.train):
+            raise RunError(f"holdout: no view of {reference} is left to train on")
         self.sdf_loss = None
         if cfg.w_sdf > 0:
             if self.ref_mesh is None:
@@ -114,17 +120,29 @@ class Reconstruction:
             self.ref_depth = None
         shape = {"type": "flexicubes", "resolution": cfg.res, "init": cfg.init, "training": True}
         try:
-            self.scene = mi.load_dict(R.mask_scene_dict(shape, self.poses, self.size, self.fov))
+            self.scene = mi.load_dict(R.mask_scene_dict(shape, self.cameras))
         except (ValueError, RuntimeError) as e:
             raise RunError(_plugin_message(e)) from None
         self.shape = self.scene.shapes()[0]
-        self.loop = Loop(self.scene, self.shape, cfg, self.ref_mask, self.ref_depth, self.sdf_loss)
+        self.loop = Loop(self.scene, self.shape, cfg, self.ref_mask, self.ref_depth, self.sdf_loss,
+                         train=self.train)
         if resume and os.path.isfile(self.folder.checkpoint):
             self._load_checkpoint()
         self.folder.write_run_json(self.frame())
         images = (None if self.ref_mesh is None else
-                  [os.path.join("references", f"view_{i:03d}.exr") for i in range(len(self.poses))])
-        outputs.write_views(os.path.join(out, "views.json"), self.fov, self.size, self.poses, self.frame(), images)
+                  [os.path.join("references", f"view_{i:03d}.exr") for i in range(len(self.cameras))])
+        outputs.write_views(os.path.join(out, "views.json"), self.cameras, self.splits, self.heldout, self.frame(),
+                            images)
+
+    @property
+    def poses(self) -> list:
+        """The views' camera-to-world matrices (grid frame, Mitsuba's axes)."""
+        return [c.to_world for c in self.cameras]
+
+    @property
+    def fov(self) -> float:
+        """The first view's horizontal field of view (degrees)."""
+        return float(self.cameras[0].fov)
 
     # ---- the run's state
     @property
