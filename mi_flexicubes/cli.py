@@ -453,6 +453,8 @@ def cmd_fit(args):
                                                            "components")})
     if "bubbles_removed" in report:
         summary["bubbles_removed"] = report["bubbles_removed"]
+    if report.get("floaters"):
+        summary["floaters_removed"] = report["floaters"]["removed_components"]
     print(json.dumps(summary, indent=2))
     extra = f", {os.path.join(args.out, 'tets.msh')}" if report.get("tets") else ""
     print(f"wrote {os.path.join(args.out, 'mesh.ply')}{extra} and {os.path.join(args.out, 'metrics.json')}")

@@ -522,7 +522,7 @@ def test_drop_bubbles_writes_the_outputs_without_them(tmp_path):
     from mi_flexicubes.bubbles import count_bubbles
     from mi_flexicubes.metrics import count_components
 
-    cfg = small(iters=4, snapshot_every=0)
+    cfg = small(iters=4, snapshot_every=0, drop_floaters=False)
     rec = Reconstruction(SPOT, str(tmp_path / "a"), cfg)
     base = rec.run(progress=False)
     sdf = rec.opt["object.sdf"].numpy()
@@ -547,11 +547,49 @@ def test_drop_bubbles_writes_the_outputs_without_them(tmp_path):
     assert len(mesh.faces) == without["faces"]
     # an output option: a finished run resumed with it is the same run (from
     # its checkpoint, without the flipped vertex)
-    again = fit(SPOT, str(tmp_path / "a"), small(iters=4, snapshot_every=0, drop_bubbles=True), resume=True,
+    again = fit(SPOT, str(tmp_path / "a"), small(iters=4, snapshot_every=0, drop_bubbles=True, drop_floaters=False),
+                resume=True,
                 progress=False)
     assert again["bubbles_removed"] == own and again["faces"] == base["faces"] - 12 * own
     with pytest.raises(RunError, match="drop_bubbles"):
         Reconstruction(SPOT, str(tmp_path / "b"), small(refine_at=(2,), drop_bubbles=True))
+
+
+def test_floaters_are_removed_by_default_and_reported(tmp_path):
+    """A piece of surface no training view supports (a bubble outside the
+    shape, and a hollow inside it that no view sees) is not in mesh.ply and
+    metrics.json counts it; ``drop_floaters`` off keeps it; an output
+    option, so the same run."""
+    import mitsuba as mi
+    import trimesh
+
+    from mi_flexicubes.metrics import count_components
+
+    cfg = small(iters=4, snapshot_every=0, drop_floaters=False)
+    rec = Reconstruction(SPOT, str(tmp_path / "a"), cfg)
+    kept = rec.run(progress=False)
+    sdf = rec.opt["object.sdf"].numpy()
+    p = rec.shape.fc.grid.vertex_positions_numpy()
+    far = int(np.argmin(np.linalg.norm(p - [0.0, 0.0, -0.875], axis=1)))
+    assert sdf[far] > 0
+    sdf[far] = -0.05  # a bubble outside the object
+    inner = int(np.argmin(np.linalg.norm(p - [0.0, 0.0, 0.0], axis=1)))
+    assert sdf[inner] < 0 and (p[inner] ** 2).sum() < 0.01
+    sdf[inner] = 0.05  # a hollow inside it: hidden from every view
+    rec.opt["object.sdf"] = mi.Float(sdf)
+    both = rec.finish()
+    assert "floaters" not in both
+    assert both["metrics"]["components"] == kept["metrics"]["components"] + 2
+    rec.cfg = FitConfig(**{**cfg.__dict__, "drop_floaters": True})
+    clean = rec.finish()
+    assert clean["floaters"]["removed_components"] >= 2
+    assert clean["floaters"]["components"] == both["metrics"]["components"]
+    assert clean["metrics"]["components"] == both["metrics"]["components"] - clean["floaters"]["removed_components"]
+    assert clean["faces"] == both["faces"] - clean["floaters"]["removed_faces"]
+    assert clean["metrics"]["components"] >= 1
+    mesh = trimesh.load(str(tmp_path / "a" / "mesh.ply"), process=False)
+    assert count_components(mesh.vertices, mesh.faces) == clean["metrics"]["components"]
+    assert FitConfig().drop_floaters  # on by default
 
 
 def test_progress_is_a_bar_on_a_terminal_and_few_lines_in_a_log():

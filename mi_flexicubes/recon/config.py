@@ -33,7 +33,7 @@ SDF_LOSSES = ("grid", "mesh")
 
 #: options that act only on the outputs written at the end, not on the
 #: optimisation: a finished run resumed with other values writes them again
-OUTPUT_OPTIONS = ("tets", "drop_bubbles", "min_iou")
+OUTPUT_OPTIONS = ("tets", "drop_bubbles", "drop_floaters", "min_iou")
 
 
 def _opt(default, help, kind=None, **meta):
@@ -95,6 +95,10 @@ class FitConfig:
     tets: bool = _opt(False, "also write OUT/tets.msh, a tetrahedral mesh of the result (Gmsh MSH 2.2)")
     drop_bubbles: bool = _opt(False, "write the final outputs without bubbles (12-triangle closed surfaces "
                               "around single grid vertices of the other sign than all six neighbours)")
+    drop_floaters: bool = _opt(True, "write mesh.ply without the connected components that no training view "
+                               "supports: hidden from every view, or seen mostly where the reference masks (and "
+                               "its depth, where used) say there is no surface (--keep-floaters: keep them)",
+                               flag="keep-floaters")
     bbox: tuple = _opt((), "the object's box in the reference's coordinates, xmin ymin zmin xmax ymax zmax, "
                        "mapped into the grid's box [-1, 1]^3 with a margin (default: a mesh's bounding box; for "
                        "an image folder the box its format records, else the masks' visual hull)",

@@ -2,10 +2,14 @@
 
 * :func:`finish`: the final outputs, from the final parameters: ``mesh.ply``
   and ``mesh.obj`` (the inference split, in the reference's coordinates;
-  without bubbles with ``drop_bubbles``), with ``tets`` ``tets.msh``,
-  ``renders/`` and ``evolution.png``, ``metrics.json`` (the mesh metrics
-  against a reference mesh, the mask IoU on the training views and
-  ``converged`` against ``min_iou``, with a ``warning`` below it),
+  without bubbles with ``drop_bubbles``; without the components no
+  training view supports unless ``drop_floaters`` is off:
+  :func:`remove_floaters`), with ``tets`` ``tets.msh`` (of the field: its
+  floaters stay), ``renders/`` and ``evolution.png``, ``metrics.json``
+  (the mesh metrics against a reference mesh, the mask IoU on the training
+  views and, where there are any, on the held-out ones, ``converged``
+  against ``min_iou`` with a ``warning`` below it, ``floaters``: the
+  components found and removed),
   ``losses.csv`` and ``losses.png``; returns the report of metrics.json;
 * :func:`write_snapshot`: ``snapshots/mesh_NNNNN.ply`` during the run;
 * :func:`write_views`: ``views.json``, the cameras; :func:`frame`, how the
@@ -114,6 +118,21 @@ def write_mesh(out, vertices, faces) -> None:
         os.replace(tmp, path)
 
 
+def remove_floaters(run, vertices, faces):
+    """``(vertices, faces, report)``: the mesh (grid frame) without the
+    components that no training view supports
+    (:func:`~mi_flexicubes.floaters.drop_unsupported` over the training
+    views' sensors and reference masks, and their depth where the fit uses
+    it, within two cells)."""
+    from ..floaters import drop_unsupported
+
+    views = [int(i) for i in run.train]
+    sensors = run.scene.sensors()
+    depths = None if run.ref_depth is None else [run.ref_depth[i] for i in views]
+    return drop_unsupported(vertices, faces, [sensors[i] for i in views], [run.ref_mask[i] for i in views],
+                            depths, depth_tolerance=2 * 2.0 / run.cfg.res)
+
+
 def write_tets(path, shape, sdf, scale, center) -> dict:
     """The tetrahedral mesh of ``shape``'s parameters with ``sdf`` (inference
     mode, untangled) at ``path`` (Gmsh MSH 2.2), in the reference's
@@ -183,6 +202,9 @@ def finish(run) -> dict:
     run.params.update(run.opt)
     sdf = final_sdf(shape, cfg.drop_bubbles)  # one for every output below
     v, f = set_mesh(shape, run.params, training=False, sdf=sdf).numpy()  # the final mesh, also rendered
+    floaters = remove_floaters(run, v, f) if cfg.drop_floaters and len(f) else None
+    if floaters is not None:
+        v, f, floaters = floaters
     v = v / run.scale + run.center
     write_mesh(out, v, f)
     write_renders(run, ((v - run.center) * run.scale, f))
@@ -200,6 +222,8 @@ def finish(run) -> dict:
         report["metrics"] = mesh_metrics((v - run.center) * run.scale, f, rv, rf) if len(f) else None
         report["reference_closed"] = run.closed
     report["mask_iou"] = iou
+    if floaters is not None:
+        report["floaters"] = floaters
     if heldout_iou is not None:
         report["heldout_mask_iou"] = heldout_iou
         report["heldout_views"] = [int(i) for i in run.heldout]
