@@ -596,6 +596,16 @@ TABLES = {
 }
 
 
+def tables_only(args, script: str) -> bool:
+    """With ``--tables``: regenerate ``script``'s tables from its CSVs (no
+    measuring), say which files were written, and return True."""
+    if not args.tables:
+        return False
+    for p in write_tables(KINDS[script], args.results, args.doc):
+        print("wrote", p)
+    return True
+
+
 def write_tables(kinds, results=RESULTS, doc=DOC) -> list[str]:
     """Regenerate the markdown of ``kinds`` from their CSVs in ``results``;
     returns the paths written."""

@@ -34,7 +34,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _bench_results import KINDS, OPTIONS, PAPER, options_of, store, write_tables  # noqa: E402
+from _bench_results import OPTIONS, PAPER, options_of, store, tables_only, write_tables  # noqa: E402
 from _bench_runs import add_fit_options, add_output_options, configs, finished_runs  # noqa: E402
 
 
@@ -150,9 +150,7 @@ def main():
     add_output_options(ap)
     add_fit_options(ap)
     a = ap.parse_args()
-    if a.tables:
-        for p in write_tables(KINDS["bench_edge_sites"], a.results, a.doc):
-            print("wrote", p)
+    if tables_only(a, "bench_edge_sites"):
         return 0
     cfgs = configs(ap, a)
     for option in ("edge_seeds", "edge_sites"):

@@ -24,7 +24,7 @@ import tempfile
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _bench_results import KINDS, store, write_tables  # noqa: E402
+from _bench_results import KINDS, store, tables_only, write_tables  # noqa: E402
 from _bench_runs import add_output_options  # noqa: E402
 
 PHASES = ("extraction", "render", "backward", "step")
@@ -85,9 +85,7 @@ def main():
     add_output_options(ap)
     add_arguments(ap, defaults=dict(views=8), only=("res", "views", "depth_loss", "spp", "spp_grad"))
     a = ap.parse_args()
-    if a.tables:
-        for p in write_tables(KINDS["bench_fit_timing"], a.results, a.doc):
-            print("wrote", p)
+    if tables_only(a, "bench_fit_timing"):
         return 0
     for name in ("steps", "rounds"):
         if getattr(a, name) < 1:

@@ -143,14 +143,12 @@ def main():
     ap.add_argument("--fine", action="store_true", help="also the uniform 128^3 grid")
     ap.add_argument("--fit-iters", type=int, default=300,
                     help="iterations of the reconstruction comparison (0: skip it)")
-    from _bench_results import KINDS, store, write_tables
+    from _bench_results import KINDS, store, tables_only, write_tables
     from _bench_runs import add_output_options
 
     add_output_options(ap)
     a = ap.parse_args()
-    if a.tables:
-        for p in write_tables(KINDS["bench_octree"], a.results, a.doc):
-            print("wrote", p)
+    if tables_only(a, "bench_octree"):
         return 0
     if not os.path.isdir(SHARED):
         print(f"[bench_octree] {SHARED} is absent: using the bundled spot.obj only")

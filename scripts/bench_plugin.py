@@ -20,7 +20,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _bench_results import KINDS, store, write_tables  # noqa: E402
+from _bench_results import KINDS, store, tables_only, write_tables  # noqa: E402
 from _bench_runs import add_output_options  # noqa: E402
 
 
@@ -87,9 +87,7 @@ def main():
     ap.add_argument("--quick", action="store_true", help="only the 16^3 loops and a 32^3 update (a check)")
     add_output_options(ap)
     a = ap.parse_args()
-    if a.tables:
-        for p in write_tables(KINDS["bench_plugin"], a.results, a.doc):
-            print("wrote", p)
+    if tables_only(a, "bench_plugin"):
         return 0
     import drjit as dr
     import mitsuba as mi

@@ -115,16 +115,14 @@ def reconstruction_meshes(res=48, iters=300):
 def main():
     import argparse
 
-    from _bench_results import KINDS, store, write_tables
+    from _bench_results import KINDS, store, tables_only, write_tables
     from _bench_runs import add_output_options
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="only the first field case, no fit (a check)")
     add_output_options(ap)
     args = ap.parse_args()
-    if args.tables:
-        for p in write_tables(KINDS["bench_untangle"], args.results, args.doc):
-            print("wrote", p)
+    if tables_only(args, "bench_untangle"):
         return 0
     import mi_flexicubes as mf
 

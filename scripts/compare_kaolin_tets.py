@@ -37,15 +37,13 @@ def measure(v, T, surf_v, surf_f, cell):
 def main():
     import argparse
 
-    from _bench_results import KINDS, store, write_tables
+    from _bench_results import KINDS, store, tables_only, write_tables
     from _bench_runs import add_output_options
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_output_options(ap)
     args = ap.parse_args()
-    if args.tables:
-        for p in write_tables(KINDS["compare_kaolin_tets"], args.results, args.doc):
-            print("wrote", p)
+    if tables_only(args, "compare_kaolin_tets"):
         return 0
     import mi_flexicubes as mf
 
