@@ -103,7 +103,7 @@ def project(points, to_world, fov, size):
 
 # -- ray casting ----------------------------------------------------------------
 
-class _Caster:
+class Caster:
     """A Mitsuba scene holding one mesh, for ray casts from any camera."""
 
     def __init__(self, vertices, faces):
@@ -181,14 +181,14 @@ def _downsample(a, ss):
 def depth_image(vertices, faces, to_world, fov, size, caster=None):
     """Distance along each pixel-centre ray to the mesh (0 where it misses),
     and the hit mask, each (size, size)."""
-    caster = caster or _Caster(vertices, faces)
+    caster = caster or Caster(vertices, faces)
     hit, t, _, _ = caster.cast(to_world, fov, size, 1)
     return t.reshape(size, size), hit.reshape(size, size)
 
 
 def coverage_image(vertices, faces, to_world, fov, size, ss=3, caster=None):
     """(size, size) share of each pixel covered by the mesh (``ss`` squared rays per pixel)."""
-    caster = caster or _Caster(vertices, faces)
+    caster = caster or Caster(vertices, faces)
     hit, _, _, _ = caster.cast(to_world, fov, size, ss)
     return _downsample(hit.reshape(size * ss, size * ss).astype(np.float64), ss)
 
@@ -202,7 +202,7 @@ def shaded(vertices, faces, to_world, fov=DEFAULT_FOV, size=256, mode="shaded", 
     :data:`BACKGROUND`; ``wireframe`` overlays the visible edges."""
     if mode not in ("shaded", "normals"):
         raise ValueError(f"mode: expected 'shaded' or 'normals', got {mode!r}")
-    caster = caster or _Caster(vertices, faces)
+    caster = caster or Caster(vertices, faces)
     n_px = size * ss
     hit, t, nrm, d = caster.cast(to_world, fov, size, ss)
     if mode == "normals":
@@ -407,7 +407,7 @@ def mesh_picture(vertices, faces, size=512, wireframe=False, turntable=0, mode="
     """A normalised mesh (see :func:`normalize`: the caller's job) from the
     default camera, or ``turntable`` views around the y axis in a grid of at
     most 4 columns (each ``size`` wide and labelled with its azimuth)."""
-    caster = _Caster(vertices, faces)
+    caster = Caster(vertices, faces)
     if not turntable:
         T = default_camera() if to_world is None else to_world
         img = shaded(vertices, faces, T, fov, size, mode, wireframe, caster=caster)
@@ -489,13 +489,13 @@ def view_panels(fit_mesh, to_world, fov, size, ref_mesh=None, ref_mask=None, ref
     fv, ff = fit_mesh
     ss = 2
     n = size * ss
-    fc = fit_caster or _Caster(fv, ff)
+    fc = fit_caster or Caster(fv, ff)
     fit_img = shaded(fv, ff, to_world, fov, size, ss=ss, caster=fc)
     fit_hit, fit_d, _, _ = fc.cast(to_world, fov, size, ss)
     fit_hit, fit_d = fit_hit.reshape(n, n), fit_d.reshape(n, n)
     fit_cov = _downsample(fit_hit.astype(np.float32), ss)
     if ref_mesh is not None:
-        rc = ref_caster or _Caster(*ref_mesh)
+        rc = ref_caster or Caster(*ref_mesh)
         ref_img = shaded(*ref_mesh, to_world, fov, size, ss=ss, caster=rc)
         ref_hit, ref_d, _, _ = rc.cast(to_world, fov, size, ss)
         ref_hit, ref_d = ref_hit.reshape(n, n), ref_d.reshape(n, n)

@@ -124,3 +124,26 @@ def test_the_checks_catch_a_violation(tmp_path, monkeypatch):
     assert found == [("fit", ["_helper"])]
     layer = _layer_of()
     assert layer["fit"] > layer["grid"]
+
+
+def test_no_private_attributes_of_other_modules():
+    """``from . import pictures as P`` then ``P._Caster``: a private name
+    reached through a module imported whole is as private as an imported one."""
+    modules = _modules()
+    problems = []
+    for m, path in modules.items():
+        tree = ast.parse(open(path).read())
+        package = [p for p in (m.split(".")[:-1] if not path.endswith("__init__.py") else m.split("."))]
+        aliases = {}
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.level:
+                base = package[:len(package) - (node.level - 1)]
+                for a in node.names:
+                    target = ".".join(base + ([node.module] if node.module else []) + [a.name])
+                    if target in modules and target != m:
+                        aliases[a.asname or a.name] = target
+        for node in ast.walk(tree):
+            if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in aliases
+                    and node.attr.startswith("_") and not node.attr.startswith("__")):
+                problems.append(f"{m}:{node.lineno} uses {aliases[node.value.id]}.{node.attr}")
+    assert not problems, "\n".join(problems)

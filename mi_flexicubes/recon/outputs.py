@@ -161,8 +161,8 @@ def write_renders(run, mesh=None) -> None:
     v, f = (np.asarray(a) for a in mesh)
     d = os.path.join(run.out, "renders")
     os.makedirs(d, exist_ok=True)
-    fit_caster = P._Caster(v, f)
-    ref_caster = None if run.ref_mesh is None else P._Caster(*run.ref_mesh)
+    fit_caster = P.Caster(v, f)
+    ref_caster = None if run.ref_mesh is None else P.Caster(*run.ref_mesh)
     for i, cam in enumerate(run.cameras):
         if cam.width != cam.height or cam.principal_point_offset_x or cam.principal_point_offset_y:
             continue  # the panels draw square, centred cameras only
