@@ -60,11 +60,14 @@ DEMO_MESH = _demo_mesh()
 def _stats(mesh, elapsed):
     import numpy as np
 
+    from .metrics import count_components
+
     tm = mesh.to_trimesh()
     tm.merge_vertices()
     return dict(vertices=int(mesh.num_vertices), faces=int(mesh.num_faces),
                 watertight=bool(tm.is_watertight), winding_consistent=bool(tm.is_winding_consistent),
                 volume=float(tm.volume) if len(tm.faces) else 0.0,
+                components=int(count_components(tm.vertices, tm.faces, merge=False)) if len(tm.faces) else 0,
                 mean_l_dev=float(np.mean(mesh.l_dev.numpy())) if mesh.num_dual_vertices else 0.0,
                 seconds=round(elapsed, 4))
 

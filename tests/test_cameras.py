@@ -381,10 +381,61 @@ def test_cameras_that_do_not_see_the_box(rendered, tmp_path):
 
     _transforms(tmp_path, rendered, lambda meta: None)
     views = load_image_folder(str(tmp_path), bbox=[5, 5, 5, 6, 6, 6])  # the box far from the object
-    with pytest.raises(RunError, match="view 0 of .*look past the grid's box.*check --bbox"):
-        check_views(views.cameras, views.masks, str(tmp_path))
-    with pytest.raises(RunError, match=r"frame 0 of .*transforms.json: .*look past the grid's box"):
-        check_views(views.cameras, views.masks, str(tmp_path), names=views.names)
+    with pytest.raises(RunError, match="view 0 of .*look past the grid's box.*--bbox misses the object"):
+        check_views(views.cameras, views.masks, str(tmp_path), format=views.format, bbox_given=True)
+    with pytest.raises(RunError, match=r"frame 0 of .*transforms.json: .*look past the grid's box") as e:
+        check_views(views.cameras, views.masks, str(tmp_path), names=views.names, format=views.format)
+    assert "--bbox" not in str(e.value)  # not given: the hint names what was
+
+
+def test_the_behind_the_camera_hint_names_the_format_convention(rendered, tmp_path):
+    from mi_flexicubes.recon.references import check_views
+
+    _transforms(tmp_path, rendered, lambda meta: None)
+    import dataclasses
+
+    views = load_image_folder(str(tmp_path))
+    # each camera turned to look away from the object (half a turn about its y)
+    turned = [dataclasses.replace(c, to_world=np.asarray(c.to_world) @ np.diag([-1.0, 1.0, -1.0, 1.0]))
+              for c in views.cameras]
+    for fmt, words in (("transforms", "OpenGL/Blender"), ("colmap", "OpenCV"), ("cameras.json", "Mitsuba")):
+        with pytest.raises(RunError, match=f"behind the camera.*{words}"):
+            check_views(turned, views.masks, str(tmp_path), format=fmt)
+
+
+def test_a_missing_mask_path_is_named(rendered, tmp_path):
+    def masks(meta):
+        for fr in meta["frames"]:
+            fr["mask_path"] = "nomask/" + fr["file_path"].split("/")[-1]
+
+    _transforms(tmp_path, rendered, masks)
+    with pytest.raises(RunError, match=r"frame 0 of .*: mask_path: mask 'nomask/r_0' not found"):
+        load_image_folder(str(tmp_path))
+
+
+def test_an_opaque_alpha_is_no_mask(rendered, tmp_path):
+    _transforms(tmp_path, rendered, lambda meta: None)
+    from PIL import Image
+
+    for p in tmp_path.rglob("*.png"):
+        img = np.asarray(Image.open(p).convert("RGBA")).copy()
+        img[..., 3] = 255
+        Image.fromarray(img).save(p)
+    with pytest.raises(RunError, match="alpha channel .* is opaque everywhere"):
+        load_image_folder(str(tmp_path))
+
+
+def test_a_field_of_view_in_degrees_is_refused(rendered, tmp_path):
+    def degrees(meta):
+        meta.pop("fl_x", None), meta.pop("fl_y", None), meta.pop("cx", None), meta.pop("cy", None)
+        meta["camera_angle_x"] = 51.3
+        for fr in meta["frames"]:
+            for k in ("fl_x", "fl_y", "cx", "cy"):
+                fr.pop(k, None)
+
+    _transforms(tmp_path, rendered, degrees)
+    with pytest.raises(RunError, match=r"camera_angle_x = 51.3: expected the field of view in radians"):
+        load_image_folder(str(tmp_path))
 
 
 def test_colmap_errors(rendered, tmp_path):

@@ -578,11 +578,13 @@ def test_floaters_are_removed_by_default_and_reported(tmp_path):
     sdf[inner] = 0.05  # a hollow inside it: hidden from every view
     rec.opt["object.sdf"] = mi.Float(sdf)
     both = rec.finish()
-    assert "floaters" not in both
+    # found and reported, not removed
+    assert both["floaters"]["removed_components"] == both["floaters"]["removed_faces"] == 0
+    assert both["floaters"]["unsupported_components"] >= 2
     assert both["metrics"]["components"] == kept["metrics"]["components"] + 2
     rec.cfg = FitConfig(**{**cfg.__dict__, "drop_floaters": True})
     clean = rec.finish()
-    assert clean["floaters"]["removed_components"] >= 2
+    assert clean["floaters"]["removed_components"] == both["floaters"]["unsupported_components"]
     assert clean["floaters"]["components"] == both["metrics"]["components"]
     assert clean["metrics"]["components"] == both["metrics"]["components"] - clean["floaters"]["removed_components"]
     assert clean["faces"] == both["faces"] - clean["floaters"]["removed_faces"]

@@ -86,7 +86,8 @@ class FitConfig:
     init: str = _opt("sphere", "initial SDF: sphere, random, or a .npy/.npz SDF file or a mesh file")
     checkpoint_every: int = _opt(100, "iterations between checkpoints (also written at the end)", min=1)
     snapshot_every: int = _opt(50, "iterations between the snapshots of evolution.png (0: none)", min=0)
-    depth: bool = _opt(True, "use the depth of the references (--no-depth: masks only)", flag="no-depth")
+    depth: bool = _opt(True, "use the depth of the references", flag="no-depth",
+                       flag_help="fit the masks only, without the references' depth")
     rig: str = _opt("", "camera rig JSON for a reference mesh (default: the bundled rig)")
     refine_at: tuple = _opt((), "iterations at which to refine the grid adaptively (an octree): the surface "
                             "cells with the largest running image-loss gradient are split", kind="ints")
@@ -96,9 +97,10 @@ class FitConfig:
     drop_bubbles: bool = _opt(False, "write the final outputs without bubbles (12-triangle closed surfaces "
                               "around single grid vertices of the other sign than all six neighbours)")
     drop_floaters: bool = _opt(True, "write mesh.ply without the connected components that no training view "
-                               "supports: hidden from every view, or seen mostly where the reference masks (and "
-                               "its depth, where used) say there is no surface (--keep-floaters: keep them)",
-                               flag="keep-floaters")
+                               "supports", flag="keep-floaters",
+                               flag_help="keep in mesh.ply the connected components that no training view "
+                               "supports (removed by default: hidden from every view, or seen mostly where the "
+                               "reference masks, and its depth where used, say there is no surface)")
     bbox: tuple = _opt((), "the object's box in the reference's coordinates, xmin ymin zmin xmax ymax zmax, "
                        "mapped into the grid's box [-1, 1]^3 with a margin (default: a mesh's bounding box; for "
                        "an image folder the box its format records, else the masks' visual hull)",
@@ -226,7 +228,9 @@ def add_arguments(parser, defaults: dict | None = None, only=None) -> None:
         m = f.metadata
         default = defaults.get(f.name, () if m["kind"] in ("ints", "floats") else f.default)
         shown = {(): "none", "": "none"}.get(default, default) if not isinstance(default, bool) else None
-        text = m["help"] + (f" (default: {shown})" if shown is not None else "")
+        text = m.get("flag_help", m["help"]) if isinstance(default, bool) and default else m["help"]
+        if shown is not None and "(default:" not in text:
+            text += f" (default: {shown})"
         kw = dict(dest=f.name, default=None, help=text.replace("%", "%%"))
         if m["kind"] == "bool":
             kw["action"] = "store_false" if default else "store_true"

@@ -122,6 +122,15 @@ def _number(d: dict, key: str, where: str, positive=True) -> float:
     return x
 
 
+def _angle(d: dict, key: str, where: str) -> float:
+    """A field of view in radians, in (0, pi)."""
+    x = _number(d, key, where)
+    if not x < np.pi:
+        raise RunError(f"reference: {where}: {key} = {x:g}: expected the field of view in radians, in (0, pi) "
+                       f"({x:g} degrees would be {np.radians(x):.4f})")
+    return x
+
+
 # -- the project's cameras.json ----------------------------------------------------
 
 def read_cameras_json(path: str) -> Dataset:
@@ -174,14 +183,14 @@ TRANSFORMS_SPLITS = ("train", "val", "test")
 _DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
 
 
-def _find_image(folder: str, name: str, where: str) -> str:
+def _find_image(folder: str, name: str, where: str, key: str = "file_path", what: str = "image") -> str:
     path = os.path.normpath(os.path.join(folder, name))
     if os.path.isfile(path):
         return path
     for ext in IMAGE_EXTENSIONS:
         if os.path.isfile(path + ext):
             return path + ext
-    raise RunError(f"reference: {where}: file_path: image {name!r} not found in {folder} "
+    raise RunError(f"reference: {where}: {key}: {what} {name!r} not found in {folder} "
                    f"(also tried the extensions {', '.join(IMAGE_EXTENSIONS[:4])})")
 
 
@@ -222,8 +231,8 @@ def read_transforms(paths: list) -> Dataset:
                 fx = _number(c, "fl_x", where)
                 fy = _number(c, "fl_y", where) if "fl_y" in c else fx
             elif "camera_angle_x" in c:
-                fx = 0.5 * w / np.tan(0.5 * _number(c, "camera_angle_x", where))
-                fy = 0.5 * h / np.tan(0.5 * _number(c, "camera_angle_y", where)) if "camera_angle_y" in c else fx
+                fx = 0.5 * w / np.tan(0.5 * _angle(c, "camera_angle_x", where))
+                fy = 0.5 * h / np.tan(0.5 * _angle(c, "camera_angle_y", where)) if "camera_angle_y" in c else fx
             else:
                 raise RunError(f"reference: {where}: no intrinsics: need camera_angle_x or fl_x (global or "
                                "per frame)")
@@ -231,13 +240,13 @@ def read_transforms(paths: list) -> Dataset:
             cy = _number(c, "cy", where, positive=False) if "cy" in c else h / 2
             cam = Camera.from_intrinsics(T, fx, fy, cx, cy, w, h)
             if "mask_path" in fr:
-                mask, channel = _find_image(folder, str(fr["mask_path"]), where), None
+                mask, channel = _find_image(folder, str(fr["mask_path"]), where, "mask_path", "mask"), None
             else:
                 mask, channel = image, "A"
             depth = None
             for key in ("depth_path", "depth_file_path"):
                 if key in fr:
-                    depth = _find_image(folder, str(fr[key]), where)
+                    depth = _find_image(folder, str(fr[key]), where, key, "depth")
             frames.append(Frame(cam, image, mask, channel, depth, str(fr.get("split", split)), where, (iw, ih)))
     return Dataset("transforms", frames)
 

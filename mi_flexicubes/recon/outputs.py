@@ -9,7 +9,7 @@
   (the mesh metrics against a reference mesh, the mask IoU on the training
   views and, where there are any, on the held-out ones, ``converged``
   against ``min_iou`` with a ``warning`` below it, ``floaters``: the
-  components found and removed),
+  components, the unsupported ones and those removed, with their faces),
   ``losses.csv`` and ``losses.png``; returns the report of metrics.json;
 * :func:`write_snapshot`: ``snapshots/mesh_NNNNN.ply`` during the run;
 * :func:`write_views`: ``views.json``, the cameras; :func:`frame`, how the
@@ -202,9 +202,14 @@ def finish(run) -> dict:
     run.params.update(run.opt)
     sdf = final_sdf(shape, cfg.drop_bubbles)  # one for every output below
     v, f = set_mesh(shape, run.params, training=False, sdf=sdf).numpy()  # the final mesh, also rendered
-    floaters = remove_floaters(run, v, f) if cfg.drop_floaters and len(f) else None
-    if floaters is not None:
-        v, f, floaters = floaters
+    floaters = None
+    if len(f):  # found either way; removed unless drop_floaters is off
+        v2, f2, floaters = remove_floaters(run, v, f)
+        floaters["unsupported_components"] = floaters["removed_components"]
+        if cfg.drop_floaters:
+            v, f = v2, f2
+        else:
+            floaters.update(removed_components=0, removed_faces=0)
     v = v / run.scale + run.center
     write_mesh(out, v, f)
     write_renders(run, ((v - run.center) * run.scale, f))

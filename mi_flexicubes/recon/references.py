@@ -92,7 +92,12 @@ def read_mask(path: str, channel, where: str) -> np.ndarray:
     if channel not in img:
         raise RunError(f"reference: {where}: image {path} has no alpha channel to take the mask from "
                        f"(channels {', '.join(img)}); give each frame a mask_path")
-    return img[channel].astype(np.float32)
+    alpha = img[channel].astype(np.float32)
+    if alpha.min() > 0.5:
+        raise RunError(f"reference: {where}: the alpha channel of {path} is opaque everywhere, so it is no "
+                       "mask (background not cut out); give each frame a mask_path or images with a "
+                       "transparent background")
+    return alpha
 
 
 def load_image_folder(path: str, size: int | None = None, bbox=None, masks: str = "") -> ImageViews:
@@ -220,14 +225,27 @@ def visual_hull_box(cameras, masks, where: str, n: int = 40) -> np.ndarray:
     return np.stack([lo, hi])
 
 
-def check_views(cameras, masks, where: str, box=((-1, -1, -1), (1, 1, 1)), tolerance=0.02, names=None) -> None:
+#: what each format's poses are, for the hint when the box is behind a camera
+CONVENTIONS = {
+    "cameras.json": "cameras.json poses are camera-to-world in Mitsuba's axes (looking along local +z, +y up); "
+                    "an OpenGL/Blender pose looks down -z: write it as a transforms.json",
+    "transforms": "transforms.json poses are read as OpenGL/Blender camera-to-world (looking down -z, +y up); "
+                  "OpenCV poses (looking down +z, +y down) must be converted, or written as a COLMAP model",
+    "colmap": "COLMAP poses are read as world-to-camera (qvec, tvec) in OpenCV axes (+z forward, +y down)",
+    "idr": "cameras.npz is read as world_mat_i = K [R | t] (world to pixels) with scale_mat_i the object's box",
+}
+
+
+def check_views(cameras, masks, where: str, box=((-1, -1, -1), (1, 1, 1)), tolerance=0.02, names=None,
+                format: str = "cameras.json", bbox_given: bool = False) -> None:
     """RunError unless every view's mask has an inside pixel and the rays of
     its inside pixels pass through the grid's ``box`` (at most ``tolerance``
     of them missing it): otherwise the object is outside the box, or the
     poses follow another axis convention than Mitsuba's (camera looking
     along its local +z, +y up). ``cameras``: :class:`.cameras.Camera` in the
     grid frame; ``masks`` one (height, width) array each; ``names`` how
-    messages name each view (default: 'view i of where')."""
+    messages name each view (default: 'view i of where'); ``format`` and
+    ``bbox_given`` choose the hint."""
     lo, hi = np.asarray(box[0], np.float64), np.asarray(box[1], np.float64)
     for i, (cam, m) in enumerate(zip(cameras, masks)):
         name = names[i] if names else f"view {i} of {where}"
@@ -246,11 +264,12 @@ def check_views(cameras, masks, where: str, box=((-1, -1, -1), (1, 1, 1)), toler
         if miss.mean() > tolerance:
             T = np.asarray(cam.to_world)
             behind = float(np.dot(T[:3, 2], (lo + hi) / 2 - T[:3, 3])) <= 0
-            hint = (" the box is behind the camera: the object is not where the box was placed (check --bbox), "
-                    "or the poses follow another axis convention (cameras.json uses Mitsuba's: the camera "
-                    "looks along its local +z; an OpenGL/Blender pose looks down -z: use transforms.json)"
-                    if behind else " the cameras do not see the box: the object is not inside the grid's box "
-                    "[-1, 1]^3 as seen from this camera (check --bbox)")
+            placed = "--bbox misses the object" if bbox_given else "the box from the masks' visual hull is wrong"
+            convention = CONVENTIONS.get(format, CONVENTIONS["cameras.json"])
+            hint = (f" the box is behind the camera: the poses follow another axis convention ({convention}), "
+                    f"or {placed}" if behind else
+                    f" this camera does not see the box: {placed}, or this view's pose and mask disagree "
+                    "(a wrong pose, or a mask of another view)")
             raise RunError(f"reference: {name}: {100 * miss.mean():.0f} % of the mask's pixels "
                            f"look past the grid's box;{hint}")
 

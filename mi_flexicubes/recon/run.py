@@ -94,7 +94,8 @@ class Reconstruction:
             self.cameras, self.splits = views.cameras, views.splits
             self.ref_mask, self.ref_depth = views.masks, views.depths
             self.scale, self.center = views.scale, views.center
-            check_views(self.cameras, self.ref_mask, reference, names=views.names)
+            check_views(self.cameras, self.ref_mask, reference, names=views.names, format=views.format,
+                        bbox_given=bool(cfg.bbox))
         else:
             v, f, self.scale, self.center = load_reference_mesh(reference, cfg.bbox or None)
             self.ref_mesh = (v, f)
