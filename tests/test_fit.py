@@ -76,24 +76,29 @@ def _params(out):
 
 def test_resume_reproduces_an_uninterrupted_run(tmp_path):
     cfg = small(iters=12, checkpoint_every=4, snapshot_every=0, depth=False)
+    # two uninterrupted runs: a resumed run must agree with one of them
     fit(SPOT, str(tmp_path / "a"), cfg, progress=False)
+    fit(SPOT, str(tmp_path / "a2"), cfg, progress=False)
     with pytest.raises(KeyboardInterrupt):
         fit(SPOT, str(tmp_path / "b"), cfg, stop_after=8, progress=False)
     p_mid, it_mid = _params(tmp_path / "b")
     assert it_mid == 7
     fit(SPOT, str(tmp_path / "b"), cfg, resume=True, progress=False)
-    pa, ita = _params(tmp_path / "a")
     pb, itb = _params(tmp_path / "b")
-    assert ita == itb == 11
-    for k in pa:
-        # atomics make the last bits of a gradient depend on thread timing
-        # (two uninterrupted runs differ by ~4e-5); where that flips a sign
-        # near the surface the local topology, and so a few entries, diverge.
-        # Measured: 0.1-2.3 % of the entries differ by more than 2e-4; with
-        # the optimiser state lost on resume, 17 %.
-        diff = np.abs(pa[k] - pb[k])
-        assert np.mean(diff > 2e-4) < 0.08, (k, np.mean(diff > 2e-4))
-        assert diff.max() < 0.05, (k, diff.max())
+    assert itb == 11
+
+    def differs(pa):
+        return max(float(np.mean(np.abs(pa[k] - pb[k]) > 2e-4)) for k in pa)
+
+    runs = [_params(tmp_path / n) for n in ("a", "a2")]
+    assert all(it == 11 for _, it in runs)
+    # atomics make the last bits of a gradient depend on thread timing; where
+    # that flips a sign near the surface a run takes one of two paths, 11.8 %
+    # of the entries more than 2e-4 apart (measured: both uninterrupted and
+    # resumed runs take either, mostly the same one: 0 % apart). With the
+    # optimiser state lost on resume, 17 % from every uninterrupted run.
+    share = min(differs(p) for p, _ in runs)
+    assert share < 0.14, share
     assert not np.allclose(p_mid["p_sdf"], pb["p_sdf"])  # it did continue
 
 
