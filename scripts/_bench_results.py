@@ -21,11 +21,12 @@ METRICS_DOC = "metrics.md"  # docs/metrics.md, relative to docs/ and docs/result
 PAPER = dict(cd=4.87e-5, f1=0.70, ecd=0.71e-2, ef1=0.43, sa_lt_10deg_pct=1.97)
 
 #: the options of a fit recorded with each measurement (FitConfig fields)
-OPTIONS = ["res", "iters", "views", "batch", "image_size", "depth_loss", "w_sdf", "sdf_scale", "w_dev"]
+OPTIONS = ["res", "iters", "views", "batch", "image_size", "depth", "depth_loss", "w_sdf", "sdf_scale", "w_dev"]
 
 #: the options of the headline quality table (docs/benchmarks.md): 64 views,
 #: 8 per iteration, the fit's other defaults
-HEADLINE = dict(res="64", iters="1000", views="64", batch="8", image_size="128", depth_loss="norm", w_dev="0.5")
+HEADLINE = dict(res="64", iters="1000", views="64", batch="8", image_size="128", depth="True", depth_loss="norm",
+                w_dev="0.5")
 
 COLUMNS = {
     "fit_timing": ["date", "machine", "load_1min", "mesh", "res", "views", "batch", "image_size", "depth_loss",
@@ -153,8 +154,9 @@ def _g(s) -> str:
 
 def options_label(r) -> str:
     """The options of a row, compactly: grid, views (per iteration), image
-    size, depth term, L_dev weight, iterations (the SDF loss: :func:`sdf_label`)."""
-    return (f"{r['res']}^3, {r['views']} views ({r['batch']} per it.), {r['image_size']}^2, depth `{r['depth_loss']}`, "
+    size, depth term (or masks only), L_dev weight, iterations (the SDF loss: :func:`sdf_label`)."""
+    depth = f"depth `{r['depth_loss']}`" if r.get("depth", "True") != "False" else "masks only (no depth)"
+    return (f"{r['res']}^3, {r['views']} views ({r['batch']} per it.), {r['image_size']}^2, {depth}, "
             f"L_dev {_g(r['w_dev'])}, {r['iters']} it.")
 
 

@@ -43,7 +43,7 @@ def run_name(mesh, cfg) -> str:
 
     base = FitConfig()
     short = dict(res=lambda v: f"-res{v}", image_size=lambda v: f"-{v}px", depth_loss=lambda v: f"-depth-{v}",
-                 w_dev=lambda v: f"-dev{v:g}")
+                 w_dev=lambda v: f"-dev{v:g}", depth=lambda v: "-masks-only")
     parts = [f"{mesh}-sdf{int(cfg.w_sdf)}-{cfg.views}v"]
     for k in OPTIONS:
         if k in ("w_sdf", "views", "iters", "batch") or getattr(cfg, k) == getattr(base, k):
@@ -118,6 +118,10 @@ OPTION_SETS = {
     "64-views-256px": dict(views=64, batch=8, image_size=256),
     "64-views-dev4": dict(views=64, batch=8, w_dev=4.0),
     "64-views-res128": dict(views=64, batch=8, res=128),
+    "masks-only": dict(depth=False),
+    "32-views": dict(views=32, batch=8),
+    "32-views-masks-only": dict(views=32, batch=8, depth=False),
+    "64-views-masks-only": dict(views=64, batch=8, depth=False),
 }
 
 
