@@ -448,7 +448,8 @@ def cmd_fit(args):
     report, rc = _run_fit("fit", args.reference, args.out, cfg, args.resume)
     if report is None:
         return rc
-    summary = {k: report[k] for k in ("faces", "vertices", "mask_iou", "heldout_mask_iou", "converged")
+    summary = {k: report[k] for k in ("faces", "vertices", "mask_iou", "heldout_mask_iou", "psnr", "heldout_psnr",
+                                      "converged")
                if k in report}
     if report.get("metrics"):
         summary.update({k: report["metrics"][k] for k in ("cd", "f1", "ecd", "ef1", "sa_lt_10deg_pct",

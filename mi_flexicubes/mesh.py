@@ -89,3 +89,25 @@ def read_mesh(path, what: str = "mesh", merge: bool = False):
         tm.merge_vertices()
     return np.asarray(tm.vertices, np.float64), np.asarray(tm.faces, np.int64)
 
+
+
+def read_vertex_colors(path, what: str = "mesh", merge: bool = False):
+    """(V, 3) float32 colours in [0, 1] as the file stores them (sRGB for
+    8-bit colours) of the vertices :func:`read_mesh` returns for the same
+    ``merge``: the file's vertex colours, or its texture sampled at the
+    vertices' UVs; None where the file has neither."""
+    import trimesh
+
+    tm = trimesh.load(str(path), force="mesh", process=False)
+    kind = getattr(tm.visual, "kind", None)
+    if kind == "texture":
+        try:
+            tm.visual = tm.visual.to_color()
+        except Exception:  # a material without an image
+            return None
+    elif kind != "vertex":
+        return None
+    if merge:
+        tm.merge_vertices()
+    c = np.asarray(tm.visual.vertex_colors)[:, :3]
+    return (c.astype(np.float32) / 255.0) if c.dtype == np.uint8 else c.astype(np.float32)

@@ -81,6 +81,35 @@ def mask_integrator(sppp: int = 1) -> dict:
     return {"type": "prb_projective", "max_depth": 1, "sppi": 0, "sppc": 0, "sppp": int(sppp), "guiding": "none"}
 
 
+def color_integrator(sppp: int = 1) -> dict:
+    """``prb_projective`` settings for colour losses: a diffuse object under
+    a constant environment, one bounce (``max_depth`` 2: the environment's
+    light reaching the surface directly, the object's own occlusion
+    included, interreflections not), the continuous derivative (``sppc``:
+    ``mi.render``'s ``spp_grad``) and the primarily visible silhouettes
+    (``sppp``), no sampling of occlusion discontinuities on the object
+    (``sppi = 0``)."""
+    return {"type": "prb_projective", "max_depth": 2, "sppi": 0, "sppp": int(sppp), "guiding": "none"}
+
+
+#: the mesh attribute holding each vertex's diffuse colour (linear RGB)
+COLOR_ATTRIBUTE = "vertex_color"
+
+
+def color_bsdf() -> dict:
+    """A diffuse BSDF whose reflectance is each vertex's colour
+    (:data:`COLOR_ATTRIBUTE`, interpolated over the triangles)."""
+    return {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": COLOR_ATTRIBUTE}}
+
+
+def render_color(scene, sensor: int, integrator, params=None, spp: int = 4, spp_grad: int = 1,
+                 seed: int = 0) -> mi.TensorXf:
+    """(H, W, 3) linear RGB of ``scene`` (:func:`mask_scene_dict` with
+    ``color``) from ``sensor`` with ``integrator`` (a loaded
+    :func:`color_integrator`), differentiable through ``params``."""
+    return mi.render(scene, params, sensor=sensor, integrator=integrator, spp=spp, spp_grad=spp_grad, seed=seed)
+
+
 def shaded_integrator() -> dict:
     """``direct_projective`` settings for shaded losses (a diffuse object
     under a directional light and a constant ambient term): direct
@@ -130,11 +159,16 @@ def shaded_scene_dict(shape, views, size: int | None = None, fov: float | None =
     return d
 
 
-def mask_scene_dict(shape, views, size: int | None = None, fov: float | None = None, sppp: int = 1) -> dict:
+def mask_scene_dict(shape, views, size: int | None = None, fov: float | None = None, sppp: int = 1,
+                    color: bool = False) -> dict:
     """A scene rendering ``1 - mask`` of ``shape`` (a plugin dict or a loaded
     ``mi.Mesh``) from each view (one sensor each, :func:`view_sensor`: a
-    matrix with ``size`` and ``fov``, or a camera of its own)."""
-    black = {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}}
+    matrix with ``size`` and ``fov``, or a camera of its own) on a
+    constant environment of radiance 1. With ``color``, the object is
+    :func:`color_bsdf` (its mesh needs the attribute before a render) and
+    the films RGB, for :func:`render_color` too; the mask render
+    (:func:`mask_integrator`: camera rays only) never looks at the BSDF."""
+    black = color_bsdf() if color else {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}}
     if isinstance(shape, dict):
         obj = dict(shape, bsdf=black)
     else:
@@ -146,16 +180,21 @@ def mask_scene_dict(shape, views, size: int | None = None, fov: float | None = N
          "object": obj}
     for i, T in enumerate(views):
         d[f"view_{i:03d}"] = view_sensor(T, size, fov)
+        if color:
+            d[f"view_{i:03d}"] = dict(d[f"view_{i:03d}"], film=dict(d[f"view_{i:03d}"]["film"], pixel_format="rgb"))
     return d
 
 
-def mesh_shape(vertices, faces) -> mi.Mesh:
-    """A ``mi.Mesh`` from numpy arrays."""
+def mesh_shape(vertices, faces, colors=None) -> mi.Mesh:
+    """A ``mi.Mesh`` from numpy arrays (``colors``: (V, 3) linear RGB, the
+    :data:`COLOR_ATTRIBUTE` of :func:`color_bsdf`)."""
     mesh = mi.Mesh("reference", len(vertices), len(faces))
     p = mi.traverse(mesh)
     p["vertex_positions"] = mi.Float(np.asarray(vertices, np.float32).ravel())
     p["faces"] = mi.UInt32(np.asarray(faces, np.uint32).ravel())
     p.update()
+    if colors is not None:
+        mesh.add_attribute(COLOR_ATTRIBUTE, 3, mi.Float(np.asarray(colors, np.float32).ravel()))
     return mesh
 
 

@@ -119,6 +119,8 @@ class MeshAdapter:
         self.mesh = mesh
         self.capacity = int(capacity)
         self.vertex_count = 0
+        #: the names of the attributes written (:meth:`write_attribute`)
+        self.attributes = set()
 
     def padded(self, vertices: mi.Point3f) -> mi.Float:
         """The flat padded buffer of ``vertices`` (differentiable), growing
@@ -146,6 +148,19 @@ class MeshAdapter:
         params["faces"] = dr.ravel(faces)
         params.update()
         self.vertex_count = n
+
+    def write_attribute(self, name: str, values: mi.Point3f) -> None:
+        """Write the per-vertex ``values`` (one 3-vector per vertex of the
+        mesh written last; differentiable) as the mesh attribute ``name``
+        (e.g. ``vertex_color``), padded to the capacity; a mesh-level update
+        only (the scene's acceleration structure does not depend on it)."""
+        flat = self.padded(values)
+        if name not in self.attributes:
+            self.mesh.add_attribute(name, 3, dr.detach(flat))
+            self.attributes.add(name)
+        params = mi.traverse(self.mesh)
+        params[name] = flat
+        params.update()
 
     def arm(self, flat: mi.Float) -> None:
         """Point the mesh at ``flat``, a buffer with the values last written

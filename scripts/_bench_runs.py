@@ -60,7 +60,7 @@ def finished_run(mesh, run_dir, cfg, option) -> dict:
     """The report (metrics.json) of the finished run of ``cfg`` on ``mesh``
     in ``run_dir``; exits naming ``option`` where the folder holds no
     finished run, another run, or one of other iterations."""
-    from mi_flexicubes.recon.rundir import run_identity
+    from mi_flexicubes.recon.rundir import run_identity, same_run
 
     run_json, report = os.path.join(run_dir, "run.json"), os.path.join(run_dir, "metrics.json")
     if not (os.path.isfile(run_json) and os.path.isfile(report) and os.path.isfile(os.path.join(run_dir, "mesh.ply"))):
@@ -68,7 +68,7 @@ def finished_run(mesh, run_dir, cfg, option) -> dict:
     with open(run_json) as fh:
         have = json.load(fh).get("run")
     want = run_identity(mesh, cfg)
-    if have != want:
+    if not same_run(have, want):
         diff = ([k for k in ("reference", "reference_id") if have.get(k) != want[k]] if isinstance(have, dict)
                 else ["run.json"])
         a, b = (have or {}).get("config", {}), want["config"]

@@ -21,9 +21,9 @@ LAYERS = [
     ("Mitsuba shape", {"shape"}),
     ("reconstruction: options, run folders, progress", {"recon", "recon.config", "recon.rundir",
                                                         "recon.progress"}),
-    ("reconstruction: cameras, references, losses, diagnostics", {"recon.cameras", "recon.formats",
-                                                                  "recon.references", "recon.losses",
-                                                                  "recon.diagnostics"}),
+    ("reconstruction: cameras, references, losses, appearance, diagnostics", {
+        "recon.cameras", "recon.formats", "recon.appearance", "recon.references", "recon.losses",
+        "recon.diagnostics"}),
     ("reconstruction: the loop and the outputs", {"recon.loop", "recon.outputs"}),
     ("reconstruction: the run", {"recon.run"}),
     ("reconstruction", {"fit"}),

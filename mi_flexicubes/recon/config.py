@@ -109,6 +109,12 @@ class FitConfig:
                         "(heldout_mask_iou; 0: none; the val/test splits of transforms files are held out "
                         "always)", min=0)
     masks: str = _opt("", "mask folder of a COLMAP model (default: masks/ next to images/)")
+    color: bool = _opt(False, "fit a diffuse colour with the shape, against the photos' RGB (an image folder's "
+                       "images; a reference mesh's vertex colours): writes mesh.ply with vertex colours and "
+                       "reports PSNR (docs/photogrammetry.md)")
+    w_rgb: float = _opt(1.0, "with --color: weight of the RGB loss (mean absolute difference in linear RGB, "
+                        "the object on a white background)", min=0.0)
+    lr_color: float = _opt(0.05, "with --color: Adam learning rate of the colour field", gt=0.0)
     min_iou: float = _opt(0.3, "the fit fails (exit status 3, outputs kept) when the final mask IoU on the "
                           "training views is below this", min=0.0, max=1.0)
 
@@ -210,6 +216,9 @@ def validate(cfg: FitConfig) -> FitConfig:
     if cfg.drop_bubbles and cfg.refine_at:
         raise ConfigError("drop_bubbles", "needs the uniform grid (six axis neighbours per vertex); on the "
                           "octree of refine_at it is not implemented")
+    if cfg.color and cfg.refine_at:
+        raise ConfigError("color", "the colour field lives on the uniform grid; with the octree of refine_at "
+                          "it is not implemented")
     if cfg.tets and cfg.refine_at:
         raise ConfigError("tets", "tetrahedral output needs the uniform grid; on the octree of refine_at "
                           "it is not implemented")

@@ -29,7 +29,10 @@ from .progress import Progress, poll_interrupt
 
 #: the columns of the loss history (:meth:`Loop.loss_history`, losses.csv,
 #: metrics.json's ``final_losses``)
-HISTORY_COLUMNS = ("iteration", "loss", "mask", "depth", "l_dev", "sign", "sdf")
+HISTORY_COLUMNS = ("iteration", "loss", "mask", "depth", "l_dev", "sign", "sdf", "rgb")
+
+#: the optimiser's key of the colour field (:class:`~.appearance.ColorField`)
+COLOR_KEY = "appearance.color"
 
 
 class Loop:
@@ -38,14 +41,21 @@ class Loop:
     ``ref_depth`` (or None: masks only), one sensor of ``scene`` per view,
     with the options ``cfg`` and the SDF loss ``sdf_loss``
     (:class:`~.losses.SDFLoss`, or None); each step draws its views from
-    ``train`` (sensor indices; default all: held-out views are never drawn)."""
+    ``train`` (sensor indices; default all: held-out views are never drawn).
+    With ``appearance`` (a :class:`~.appearance.ColorField`) and ``ref_rgb``
+    (views, H, W, 3: linear RGB on white), the colour is optimised too
+    (Adam key :data:`COLOR_KEY`) against the RGB loss."""
 
-    def __init__(self, scene, shape, cfg, ref_mask, ref_depth=None, sdf_loss=None, train=None):
+    def __init__(self, scene, shape, cfg, ref_mask, ref_depth=None, sdf_loss=None, train=None, appearance=None,
+                 ref_rgb=None):
         self.scene, self.shape, self.cfg, self.sdf_loss = scene, shape, cfg, sdf_loss
+        self.appearance = appearance
+        self.ref_rgb_t = None if ref_rgb is None else [mi.Float(np.asarray(c, np.float32).ravel()) for c in ref_rgb]
+        self.color_integrator = None if appearance is None else mi.load_dict(R.color_integrator())
         self.train = np.arange(len(ref_mask)) if train is None else np.asarray(train, np.int64)
         self.n_views = len(self.train)
         #: the optimised parameters' keys in ``mi.traverse(scene)``
-        self.keys = [self.key(k) for k in PARAMS]
+        self.keys = [self.key(k) for k in PARAMS] + ([COLOR_KEY] if appearance is not None else [])
         self.ref_mask_t = [mi.Float(np.asarray(m).ravel()) for m in ref_mask]
         self.ref_depth_t = None if ref_depth is None else [mi.Float(np.asarray(d).ravel()) for d in ref_depth]
         #: the first iteration :meth:`run` does (after a checkpoint: the next one)
@@ -70,17 +80,18 @@ class Loop:
         # the parameters it gets into a dict on every call, and the scene's
         # full list grows with every camera of the rig (8 per sensor)
         self.render_params = mi.traverse(self.scene)
-        self.render_params.keep([self.key("vertex_positions")])
+        self.render_params.keep([self.key("vertex_positions")] + (
+            [self.key(R.COLOR_ATTRIBUTE)] if self.appearance is not None else []))
         self.opt = mi.ad.Adam(lr=self.cfg.lr_weights)
         for k in self.keys:
-            self.opt[k] = self.params[k]
+            self.opt[k] = self.appearance.raw if k == COLOR_KEY else self.params[k]
         self.set_learning_rates(1.0)
 
     def set_learning_rates(self, factor: float) -> None:
         """Each parameter's learning rate (``lr_sdf``, ``lr_deform``,
         ``lr_weights``) times ``factor``."""
         cfg = self.cfg
-        base = {"sdf": cfg.lr_sdf, "deform": cfg.lr_deform}
+        base = {"sdf": cfg.lr_sdf, "deform": cfg.lr_deform, "color": cfg.lr_color}
         self.opt.set_learning_rate({k: base.get(k.split(".", 1)[1], cfg.lr_weights) * factor for k in self.keys})
 
     # ---- one iteration
@@ -103,11 +114,12 @@ class Loop:
         if cfg.lr_decay:
             self.set_learning_rates(10.0 ** (-cfg.lr_decay * it))
         self.params.update(self.opt)  # re-extracts the mesh (training split), one BVH rebuild
+        self.write_colors()
         mark("extraction")
         # the per-iteration randomness depends only on the seed and the
         # iteration: a resumed run draws what an uninterrupted one does
         rng = np.random.default_rng([cfg.seed, it])
-        image_loss, l_mask, l_depth = self._image_loss(rng)
+        image_loss, l_mask, l_depth, l_rgb = self._image_loss(rng)
         mark("render")
         sdf = self.opt[self.key("sdf")]
         tracking = self.tracking(it)
@@ -122,17 +134,24 @@ class Loop:
         mark("backward")
         self.opt.step()
         mark("step")
-        total = l_mask * cfg.w_mask + l_depth * cfg.w_depth + float(reg[0])
-        self.history.append([it, total, l_mask, l_depth, float(l_dev[0]), float(l_sign[0]), l_sdf])
+        total = l_mask * cfg.w_mask + l_depth * cfg.w_depth + l_rgb * cfg.w_rgb + float(reg[0])
+        self.history.append([it, total, l_mask, l_depth, float(l_dev[0]), float(l_sign[0]), l_sdf, l_rgb])
         return total
 
+    def write_colors(self) -> None:
+        """Colour the mesh as last extracted from the optimiser's colour
+        field (differentiable in it; nothing without an appearance)."""
+        if self.appearance is not None:
+            self.appearance.raw = self.opt[COLOR_KEY]
+            self.appearance.write(self.shape)
+
     def _image_loss(self, rng):
-        """``(loss, mask, depth)``: the weighted image loss of ``batch``
-        random views (differentiable) and its mask and depth terms' values."""
+        """``(loss, mask, depth, rgb)``: the weighted image loss of ``batch``
+        random views (differentiable) and its mask, depth and RGB terms' values."""
         cfg = self.cfg
         vb = self.shape.vertex_buffer()  # differentiable in the parameters; the renders use it
         views = self.train[rng.choice(self.n_views, size=min(cfg.batch, self.n_views), replace=False)]
-        l_mask = l_depth = 0.0
+        l_mask = l_depth = l_rgb = 0.0
         loss = mi.Float(0.0)
         for view in views:
             seed = int(rng.integers(0, 2**31 - 1))
@@ -153,8 +172,14 @@ class Loop:
                     ld = dr.sum(dr.select(both, dr.sqrt(dr.square(d - ref) + 1e-8), 0.0)) / dr.width(d)
                 loss = loss + cfg.w_depth * ld / len(views)
                 l_depth += float(ld[0]) / len(views)
+            if self.ref_rgb_t is not None:
+                c = R.render_color(self.scene, int(view), self.color_integrator, self.render_params, spp=cfg.spp,
+                                   spp_grad=cfg.spp_grad, seed=seed + 1)
+                lc = dr.mean(dr.abs(c.array - self.ref_rgb_t[view]))
+                loss = loss + cfg.w_rgb * lc / len(views)
+                l_rgb += float(lc[0]) / len(views)
             l_mask += float(lm[0]) / len(views)
-        return loss, l_mask, l_depth
+        return loss, l_mask, l_depth, l_rgb
 
     def _regularisers(self, it, sdf, rng):
         """``(reg, l_dev, l_sign, l_sdf)``: the weighted sum of the

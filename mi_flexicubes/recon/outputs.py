@@ -7,7 +7,9 @@
   :func:`remove_floaters`), with ``tets`` ``tets.msh`` (of the field: its
   floaters stay), ``renders/`` and ``evolution.png``, ``metrics.json``
   (the mesh metrics against a reference mesh, the mask IoU on the training
-  views and, where there are any, on the held-out ones, ``converged``
+  views and, where there are any, on the held-out ones; with ``color`` the
+  PSNR of the colour renders likewise, ``psnr`` and ``heldout_psnr``,
+  ``mesh.ply`` with vertex colours and ``renders/rgb_NNN.png``; ``converged``
   against ``min_iou`` with a ``warning`` below it, ``floaters``: the
   components, the unsupported ones and those removed, with their faces),
   ``losses.csv`` and ``losses.png``; returns the report of metrics.json;
@@ -18,7 +20,7 @@
 The functions over the run state take ``run``, a
 :class:`~mi_flexicubes.recon.run.Reconstruction` (they read its ``cfg``,
 ``out``, ``shape``, ``scene``, ``params``, ``cameras``, ``train``, ``heldout``,
-``ref_mask``, ``ref_depth``, ``ref_mesh``, ``closed``, ``scale``, ``center``
+``ref_mask``, ``ref_depth``, ``ref_rgb``, ``appearance``, ``ref_mesh``, ``closed``, ``scale``, ``center``
 and ``loop``); the others name what they need.
 """
 
@@ -87,12 +89,15 @@ def final_sdf(shape, drop_bubbles: bool):
     return remove_bubbles(shape.fc.grid, shape.sdf)
 
 
-def set_mesh(shape, scene_params, training: bool, sdf=None):
+def set_mesh(shape, scene_params, training: bool, sdf=None, appearance=None):
     """Extract ``shape`` with the given split (from ``sdf`` where given, else
     its own) into the scene and rebuild the scene around it (``scene_params``:
-    ``mi.traverse(scene)``); returns the extraction."""
+    ``mi.traverse(scene)``), coloured by ``appearance`` where given (a
+    :class:`~.appearance.ColorField`); returns the extraction."""
     with dr.suspend_grad():
         res = shape.extract(training=training, sdf=sdf)
+        if appearance is not None:
+            appearance.write(shape, dr.detach(appearance.raw))
     shape.commit(scene_params)
     return res
 
@@ -101,16 +106,21 @@ def final_mesh(run):
     """The inference-mode mesh of the run's current parameters (without
     bubbles with ``drop_bubbles``) in the reference's coordinates:
     (V, 3), (F, 3). The scene keeps the training mesh."""
-    v, f = set_mesh(run.shape, run.params, training=False, sdf=final_sdf(run.shape, run.cfg.drop_bubbles)).numpy()
-    set_mesh(run.shape, run.params, training=True)
+    v, f = set_mesh(run.shape, run.params, training=False, sdf=final_sdf(run.shape, run.cfg.drop_bubbles),
+                    appearance=run.appearance).numpy()
+    set_mesh(run.shape, run.params, training=True, appearance=run.appearance)
     return v / run.scale + run.center, f
 
 
-def write_mesh(out, vertices, faces) -> None:
-    """``mesh.ply`` and ``mesh.obj`` in ``out``, atomically."""
+def write_mesh(out, vertices, faces, colors=None) -> None:
+    """``mesh.ply`` and ``mesh.obj`` in ``out``, atomically; with ``colors``
+    ((V, 3) linear RGB) as 8-bit sRGB vertex colours."""
     import trimesh
 
-    tm = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+    from .appearance import linear_to_srgb
+
+    vc = None if colors is None else np.round(linear_to_srgb(colors) * 255).astype(np.uint8)
+    tm = trimesh.Trimesh(vertices=vertices, faces=faces, vertex_colors=vc, process=False)
     for name in ("mesh.ply", "mesh.obj"):
         path = os.path.join(out, name)
         tmp = path + ".tmp" + os.path.splitext(name)[1]
@@ -180,6 +190,33 @@ def write_renders(run, mesh=None) -> None:
                     P.evolution(frames, run.center, run.scale, max_frames=EVOLUTION_FRAMES))
 
 
+def color_scores(run, views, spp: int = 64) -> list:
+    """PSNR (dB, :func:`~.appearance.psnr`) of the scene's colour renders
+    against the reference photos, per view of ``views``; each render beside
+    its photo in ``renders/rgb_NNN.png`` (sRGB, at least
+    :data:`PICTURE_SIZE` pixels tall)."""
+    import mitsuba as mi
+
+    from .. import pictures as P
+    from .. import render as R
+    from .appearance import linear_to_srgb, psnr
+
+    integrator = mi.load_dict(R.color_integrator())
+    d = os.path.join(run.out, "renders")
+    os.makedirs(d, exist_ok=True)
+    out = []
+    with dr.suspend_grad():
+        for i in views:
+            img = np.asarray(R.render_color(run.scene, int(i), integrator, spp=spp, seed=int(i)).numpy(), np.float32)
+            ref = np.asarray(run.ref_rgb[int(i)], np.float32)
+            out.append(psnr(img, ref))
+            pair = np.concatenate([linear_to_srgb(ref), linear_to_srgb(img)], 1)
+            k = max(1, -(-PICTURE_SIZE // pair.shape[0]))
+            P.write_png(os.path.join(d, f"rgb_{int(i):03d}.png"),
+                        np.round(np.repeat(np.repeat(pair, k, 0), k, 1) * 255).astype(np.uint8))
+    return out
+
+
 def write_losses(out, history) -> None:
     """``losses.csv`` (a header of :data:`HISTORY_COLUMNS`) and, after at
     least one iteration, ``losses.png`` in ``out``; ``history`` an
@@ -200,8 +237,10 @@ def finish(run) -> dict:
     # the shape still holds the parameters the last step started from (or,
     # for a finished run resumed, its initial ones): take the final ones
     run.params.update(run.opt)
+    if run.appearance is not None:
+        run.loop.write_colors()  # the final colour field, the optimiser's
     sdf = final_sdf(shape, cfg.drop_bubbles)  # one for every output below
-    v, f = set_mesh(shape, run.params, training=False, sdf=sdf).numpy()  # the final mesh, also rendered
+    v, f = set_mesh(shape, run.params, training=False, sdf=sdf, appearance=run.appearance).numpy()  # also rendered
     floaters = None
     if len(f):  # found either way; removed unless drop_floaters is off
         v2, f2, floaters = remove_floaters(run, v, f)
@@ -210,12 +249,17 @@ def finish(run) -> dict:
             v, f = v2, f2
         else:
             floaters.update(removed_components=0, removed_faces=0)
+    colors = None if run.appearance is None else run.appearance.vertex_colors(v)
     v = v / run.scale + run.center
-    write_mesh(out, v, f)
+    write_mesh(out, v, f, colors)
     write_renders(run, ((v - run.center) * run.scale, f))
     iou = mask_iou(run.scene, run.ref_mask, run.train)
     heldout_iou = mask_iou(run.scene, run.ref_mask, run.heldout) if len(run.heldout) else None
-    set_mesh(shape, run.params, training=True)
+    psnr = heldout_psnr = None
+    if run.appearance is not None:
+        psnr = float(np.mean(color_scores(run, run.train)))
+        heldout_psnr = float(np.mean(color_scores(run, run.heldout))) if len(run.heldout) else None
+    set_mesh(shape, run.params, training=True, appearance=run.appearance)
     history = run.loop.history
     report = {"iterations": cfg.iters, "history_columns": list(HISTORY_COLUMNS),
               "final_losses": dict(zip(HISTORY_COLUMNS, history[-1])) if history else None,
@@ -229,6 +273,10 @@ def finish(run) -> dict:
     report["mask_iou"] = iou
     if floaters is not None:
         report["floaters"] = floaters
+    if psnr is not None:
+        report["psnr"] = psnr
+    if heldout_psnr is not None:
+        report["heldout_psnr"] = heldout_psnr
     if heldout_iou is not None:
         report["heldout_mask_iou"] = heldout_iou
         report["heldout_views"] = [int(i) for i in run.heldout]

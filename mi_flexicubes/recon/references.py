@@ -78,6 +78,8 @@ class ImageViews:
     center: np.ndarray
     format: str
     names: list | None = None
+    #: with colour: (height, width, 3) linear RGB per view, composited on white by its mask
+    images: list | None = None
 
 
 def read_mask(path: str, channel, where: str) -> np.ndarray:
@@ -100,7 +102,31 @@ def read_mask(path: str, channel, where: str) -> np.ndarray:
     return alpha
 
 
-def load_image_folder(path: str, size: int | None = None, bbox=None, masks: str = "") -> ImageViews:
+def read_photo(path: str, mask, where: str) -> np.ndarray:
+    """(H, W, 3) linear RGB of the photo at ``path`` composited on white by
+    ``mask`` ((H, W) coverage): 8- and 16-bit files are decoded from sRGB,
+    EXR taken as linear; a grey image gives three equal channels."""
+    from .appearance import composite, srgb_to_linear
+
+    try:
+        img = R.read_exr(path)
+    except ValueError as e:
+        raise RunError(f"reference: {where}: {e}") from None
+    chans = [img[k] for k in img if k not in ("A", "a", "alpha")]
+    if len(chans) >= 3:
+        rgb = np.stack(chans[:3], -1)
+    else:
+        rgb = np.repeat(chans[0][..., None], 3, -1)
+    if rgb.shape[:2] != np.shape(mask):
+        raise RunError(f"reference: {where}: image {path} is {rgb.shape[1]}x{rgb.shape[0]}, its mask "
+                       f"{np.shape(mask)[1]}x{np.shape(mask)[0]}: they must match")
+    if not path.lower().endswith(".exr"):
+        rgb = srgb_to_linear(rgb)
+    return composite(rgb, mask)
+
+
+def load_image_folder(path: str, size: int | None = None, bbox=None, masks: str = "",
+                      color: bool = False) -> ImageViews:
     """The views of the image folder ``path`` (any format of
     :func:`.formats.read_folder`; ``masks``: COLMAP's mask folder), each
     mask and depth checked against its image's size and resampled to the
@@ -108,9 +134,10 @@ def load_image_folder(path: str, size: int | None = None, bbox=None, masks: str 
     brought into the scene frame: ``bbox`` (xmin ymin zmin xmax ymax zmax)
     where given, else the box the format records (cameras.json: [-1, 1]^3,
     IDR: the scale matrix's sphere), else the masks' visual hull
-    (:func:`visual_hull_box`)."""
+    (:func:`visual_hull_box`). With ``color``, each frame's photo too
+    (:func:`read_photo`, area-resampled: :attr:`ImageViews.images`)."""
     ds = read_folder(path, masks)
-    cams, ms, ds_depth = [], [], []
+    cams, ms, ds_depth, photos = [], [], [], []
     for fr in ds.frames:
         m = read_mask(fr.mask, fr.mask_channel, fr.where)
         w, h = fr.source_size
@@ -120,6 +147,12 @@ def load_image_folder(path: str, size: int | None = None, bbox=None, masks: str 
         cam = fr.camera.resized(size) if size else fr.camera
         cams.append(cam)
         ms.append(np.clip(area_resample(m, cam.height, cam.width), 0.0, 1.0))
+        if color:
+            if fr.image is None:
+                raise RunError(f"color: {fr.where} has a mask but no photo ({ds.format} lists masks only); "
+                               "the colour needs the photos")
+            rgb = read_photo(fr.image, m, fr.where)
+            photos.append(np.stack([area_resample(rgb[..., c], cam.height, cam.width) for c in range(3)], -1))
         if fr.depth is not None:
             if not fr.depth.lower().endswith(".exr"):
                 raise RunError(f"reference: {fr.where}: depth {fr.depth}: expected an EXR of the distance along "
@@ -147,7 +180,8 @@ def load_image_folder(path: str, size: int | None = None, bbox=None, masks: str 
     scale, center = frame_from_box(*box)
     cams = [c.transformed(scale, center) for c in cams]
     depths = [d * np.float32(scale) for d in ds_depth] if ds_depth else None
-    return ImageViews(cams, ms, depths, splits, scale, center, ds.format, [fr.where for fr in ds.frames])
+    return ImageViews(cams, ms, depths, splits, scale, center, ds.format, [fr.where for fr in ds.frames],
+                      photos if color else None)
 
 
 def training_views(splits, holdout: int = 0) -> tuple:
@@ -274,16 +308,21 @@ def check_views(cameras, masks, where: str, box=((-1, -1, -1), (1, 1, 1)), toler
                            f"look past the grid's box;{hint}")
 
 
-def render_references(vertices, faces, views, size=None, fov=None, out_dir=None, spp=64):
+def render_references(vertices, faces, views, size=None, fov=None, out_dir=None, spp=64, colors=None):
     """Masks and depth of a reference mesh from each view (a
     :class:`.cameras.Camera`, or a camera-to-world matrix with ``size`` and
     ``fov``), written as EXR into ``out_dir``; lists of (height, width)
-    arrays."""
+    arrays. With ``colors`` ((V, 3) linear RGB per vertex), also the photos
+    of the diffuse mesh under the constant environment
+    (:func:`~mi_flexicubes.render.render_color`), (height, width, 3) each,
+    as a third list (``rgb_NNN.exr``)."""
     cams = [v if isinstance(v, Camera) else Camera(np.asarray(v, np.float64), float(fov), int(size), int(size))
             for v in views]
     os.makedirs(out_dir, exist_ok=True)
-    scene = mi.load_dict(R.mask_scene_dict(R.mesh_shape(vertices, faces), cams))
-    masks, depths = [], []
+    color = colors is not None
+    scene = mi.load_dict(R.mask_scene_dict(R.mesh_shape(vertices, faces, colors), cams, color=color))
+    integrator = mi.load_dict(R.color_integrator()) if color else None
+    masks, depths, photos = [], [], []
     for i, c in enumerate(cams):
         m = R.render_mask(scene, i, spp=spp, seed=i).numpy()
         dep, _ = R.render_depth(scene, i)
@@ -291,8 +330,13 @@ def render_references(vertices, faces, views, size=None, fov=None, out_dir=None,
         R.write_exr(os.path.join(out_dir, f"view_{i:03d}.exr"), {"mask": m, "depth": dep}, (c.height, c.width))
         masks.append(m.astype(np.float32))
         depths.append(dep.astype(np.float32))
+        if color:
+            rgb = np.asarray(R.render_color(scene, i, integrator, spp=4 * spp, seed=i).numpy(), np.float32)
+            R.write_exr(os.path.join(out_dir, f"rgb_{i:03d}.exr"), {k: rgb[..., j] for j, k in enumerate("RGB")},
+                        (c.height, c.width))
+            photos.append(rgb)
         poll_interrupt()
-    return masks, depths
+    return (masks, depths, photos) if color else (masks, depths)
 
 
 # -- losses -------------------------------------------------------------------

@@ -18,10 +18,12 @@ import mitsuba as mi
 
 from .. import render as R
 from ..grid import Grid, check_memory
+from ..mesh import read_vertex_colors
 from ..mesh_sdf import is_closed
 from . import outputs
 from .config import ConfigError, FitConfig, RunError, validate
-from .loop import Loop
+from .appearance import ColorField, srgb_to_linear
+from .loop import HISTORY_COLUMNS, Loop
 from .losses import SDFLoss
 from .progress import deferred_interrupts
 from .cameras import Camera
@@ -51,10 +53,12 @@ class Reconstruction:
     The references: ``cameras`` (:class:`~.cameras.Camera`, one per view;
     ``poses`` and ``fov`` from them), ``splits``, ``train`` / ``heldout``
     (view indices), ``ref_mask``,
-    ``ref_depth``, ``ref_mesh`` (in the grid frame, or None), ``closed``,
+    ``ref_depth``, ``ref_rgb`` (with ``color``: linear RGB on white per
+    view, else None), ``ref_mesh`` (in the grid frame, or None), ``closed``,
     ``scale``, ``center`` (:meth:`frame`). The optimisation: ``scene``,
     ``shape``, ``loop`` (:class:`~.loop.Loop`: ``opt``, ``params``,
-    ``keys``, ``history``, ``start`` are its), ``sdf_loss``
+    ``keys``, ``history``, ``start`` are its), ``appearance``
+    (:class:`~.appearance.ColorField` with ``color``, else None), ``sdf_loss``
     (:class:`~.losses.SDFLoss` or None)."""
 
     def __init__(self, reference: str, out: str, cfg: FitConfig, resume: bool = False):
@@ -89,9 +93,11 @@ class Reconstruction:
         rig = R.load_rig(cfg.rig or None)
         self.ref_mesh = None
         self.closed = False
+        self.ref_rgb = None
         if os.path.isdir(reference):
-            views = load_image_folder(reference, cfg.image_size, cfg.bbox or None, cfg.masks)
+            views = load_image_folder(reference, cfg.image_size, cfg.bbox or None, cfg.masks, color=cfg.color)
             self.cameras, self.splits = views.cameras, views.splits
+            self.ref_rgb = views.images
             self.ref_mask, self.ref_depth = views.masks, views.depths
             self.scale, self.center = views.scale, views.center
             check_views(self.cameras, self.ref_mask, reference, names=views.names, format=views.format,
@@ -103,8 +109,16 @@ class Reconstruction:
             self.cameras = [Camera(T, float(rig["fov"]), cfg.image_size, cfg.image_size) for T in
                             R.fibonacci_views(cfg.views, float(rig["distance"]), rig.get("up", (0, 1, 0)))]
             self.splits = ["train"] * len(self.cameras)
-            self.ref_mask, self.ref_depth = render_references(
-                v, f, self.cameras, out_dir=os.path.join(out, "references"))
+            colors = None
+            if cfg.color:
+                colors = read_vertex_colors(reference, "reference", merge=True)
+                if colors is None or len(colors) != len(v):
+                    raise RunError(f"color: {reference} has no vertex colours or texture to render the "
+                                   "reference's photos from (fit its images instead, or leave --color out)")
+                colors = srgb_to_linear(colors)
+            refs = render_references(v, f, self.cameras, out_dir=os.path.join(out, "references"), colors=colors)
+            self.ref_mask, self.ref_depth = refs[0], refs[1]
+            self.ref_rgb = refs[2] if cfg.color else None
         self.train, self.heldout = training_views(self.splits, cfg.holdout)
         if not len(self.train):
             raise RunError(f"holdout: no view of {reference} is left to train on")
@@ -121,12 +135,15 @@ class Reconstruction:
             self.ref_depth = None
         shape = {"type": "flexicubes", "resolution": cfg.res, "init": cfg.init, "training": True}
         try:
-            self.scene = mi.load_dict(R.mask_scene_dict(shape, self.cameras))
+            self.scene = mi.load_dict(R.mask_scene_dict(shape, self.cameras, color=cfg.color))
         except (ValueError, RuntimeError) as e:
             raise RunError(_plugin_message(e)) from None
         self.shape = self.scene.shapes()[0]
+        self.appearance = ColorField(self.shape.fc.grid) if cfg.color else None
+        if self.appearance is not None:
+            self.appearance.write(self.shape)
         self.loop = Loop(self.scene, self.shape, cfg, self.ref_mask, self.ref_depth, self.sdf_loss,
-                         train=self.train)
+                         train=self.train, appearance=self.appearance, ref_rgb=self.ref_rgb)
         if resume and os.path.isfile(self.folder.checkpoint):
             self._load_checkpoint()
         self.folder.write_run_json(self.frame())
@@ -217,7 +234,10 @@ class Reconstruction:
             raise RunError(f"iters: the run in {self.out} has done {loop.start} iterations; set it to "
                            f"{loop.start} or more to continue or rewrite it, or choose another folder "
                            "(nothing was changed)")
-        loop.history = [list(r) for r in ck["history"]]
+        # a checkpoint of a version with fewer loss columns: the new ones 0
+        width = len(HISTORY_COLUMNS)
+        loop.history = [list(r) + [0.0] * (width - len(r)) for r in ck["history"]]
+        loop.write_colors()
 
     # ---- outputs
     def snapshot(self, it: int) -> None:

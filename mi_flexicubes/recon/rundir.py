@@ -108,6 +108,21 @@ def run_identity(reference: str, cfg) -> dict:
     return json.loads(json.dumps({"reference": ref, "reference_id": ident, "config": options}))
 
 
+#: options added after runs were first recorded: a run.json without one of
+#: them ran with its value here (the behaviour before the option existed)
+LATER_OPTIONS = {"color": False, "w_rgb": 1.0, "lr_color": 0.05}
+
+
+def same_run(old, new) -> bool:
+    """Whether the run identity ``old`` (read from a run.json) is ``new``
+    (:func:`run_identity`), an option of :data:`LATER_OPTIONS` that ``old``
+    does not record counting as its value there."""
+    if not isinstance(old, dict) or not isinstance(old.get("config"), dict):
+        return False
+    filled = dict(old, config={**LATER_OPTIONS, **old["config"]})
+    return filled == new
+
+
 def run_difference(old, new) -> str:
     """What differs between two run identities (:func:`run_identity`), named."""
     if not isinstance(old, dict) or not isinstance(old.get("config"), dict):
@@ -117,7 +132,7 @@ def run_difference(old, new) -> str:
     if old.get("reference_id") != new["reference_id"]:
         return (f"reference {new['reference']!r} changed since: content hash {old.get('reference_id')!r} "
                 f"there, {new['reference_id']!r} now")
-    a, b = old["config"], new["config"]
+    a, b = {**LATER_OPTIONS, **old["config"]}, new["config"]
     missing = "(not recorded)"  # an option the older version did not have
     diff = [f"{k} {a.get(k, missing)!r} there, {b.get(k, missing)!r} here"
             for k in sorted(set(a) | set(b)) if a.get(k, missing) != b.get(k, missing)]
@@ -159,7 +174,7 @@ class RunFolder:
                 raise RunError(f"out: {run} cannot be read ({e}); choose another folder "
                                "(nothing was changed)") from None
             old = old.get("run") if isinstance(old, dict) else None
-            if old != self.identity:
+            if not same_run(old, self.identity):
                 raise RunError(f"out: {out} holds another run ({run_difference(old, self.identity)}); "
                                "choose another folder (nothing was changed)")
             if not os.path.isfile(self.checkpoint):
