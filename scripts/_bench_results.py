@@ -54,6 +54,9 @@ COLUMNS = {
                     "boundary_over_surface", "longest_edge_cells", "inverted_remaining", "at_self_intersection"],
     "plugin": ["date", "machine", "load_1min", "measurement", "scene", "res", "image_size", "views", "integrator",
                "pattern", "seconds", "vertices"],
+    "fit_imperfect": ["date", "mesh", "condition", "res", "iters", "views", "batch", "image_size", "source_size",
+                      "cd", "f1", "sa_lt_10deg_pct", "non_manifold_edges", "non_manifold_vertices", "components",
+                      "faces", "mask_iou", "heldout_mask_iou", "seconds"],
     "edge_sites": ["date", "mesh"] + OPTIONS + [
         "seeds", "min_pct", "cx", "cy", "cz", "other_sites", "fit_pct", "reference_pct", "turn_reference",
         "turn_fit", "matched_pct"],
@@ -63,7 +66,8 @@ COLUMNS = {
 KINDS = {"bench_fit_timing": ["fit_timing"], "bench_fit_quality": ["fit_quality", "metric_floor"],
          "bench_edge_sites": ["edge_seeds", "edge_sites"], "bench_plugin": ["plugin"],
          "bench_extract": ["extract", "extract_phases"], "bench_octree": ["octree"],
-         "bench_untangle": ["untangle"], "compare_kaolin_tets": ["kaolin_tets"]}
+         "bench_untangle": ["untangle"], "compare_kaolin_tets": ["kaolin_tets"],
+         "bench_imperfect": ["fit_imperfect"]}
 
 
 def csv_path(kind, results=RESULTS):
@@ -582,6 +586,110 @@ def plugin_headline(rows, results=RESULTS) -> str:
     return "\n".join(lines)
 
 
+# -- fits from imperfect data (scripts/bench_imperfect.py) ------------------------
+
+#: the conditions of the imperfect-data benchmark, in the tables' order
+IMPERFECT_CONDITIONS = ["clean", "eroded-2px", "dilated-2px", "salt-pepper-1pct", "missing-chunk", "pose-0.5deg",
+                        "intrinsics-mixed"]
+
+#: what each condition does to the masks or cameras written
+IMPERFECT_MEANING = {
+    "clean": "the true binary masks and poses",
+    "eroded-2px": "each mask eroded by a disc of radius 2 px (the 5x5 diamond)",
+    "dilated-2px": "each mask dilated by the same disc",
+    "salt-pepper-1pct": "1 % of each mask's pixels flipped",
+    "missing-chunk": "a disc of 10 % of the object's pixels removed from each mask, at a random object pixel",
+    "pose-0.5deg": "each camera rotated by 0.5 degrees about a random axis through its centre and moved by "
+                   "0.5 % of its distance to the origin (masks of the true poses)",
+    "intrinsics-mixed": "each view its own film (384x512, 512x384 or 640x480 at a source size of 512), "
+                        "horizontal fov in 35-50 degrees, principal point offsets within 2 % of the film, "
+                        "rendered from that camera (moved along its axis to frame the object as the rig does)",
+}
+
+#: the options of the headline imperfect-data table (docs/benchmarks.md)
+IMPERFECT_HEADLINE = dict(res="64", iters="1000", views="32", batch="8", image_size="128", source_size="512")
+_IMPERFECT_OPTIONS = ["res", "iters", "views", "batch", "image_size", "source_size"]
+
+
+def _imperfect_options(r) -> str:
+    return (f"{r['res']}^3, {r['views']} views ({r['batch']} per it.), {r['source_size']}^2 masks fitted at "
+            f"{r['image_size']}^2, {r['iters']} it.")
+
+
+def _imperfect_sorted(rows) -> list:
+    """The rows by options and mesh (in the order they first appear), then
+    condition (:data:`IMPERFECT_CONDITIONS`)."""
+    first = {}
+    for i, r in enumerate(rows):
+        first.setdefault(tuple(r[k] for k in _IMPERFECT_OPTIONS), len(first))
+        first.setdefault(("mesh", r["mesh"]), len(first))
+    order = {c: i for i, c in enumerate(IMPERFECT_CONDITIONS)}
+    return sorted(rows, key=lambda r: (first[tuple(r[k] for k in _IMPERFECT_OPTIONS)], first[("mesh", r["mesh"])],
+                                       order.get(r["condition"], len(order)), r["condition"]))
+
+
+def _imperfect_cells(r, rows) -> list:
+    """A row's cells, with CD / CD_clean and F1 - F1_clean against the clean
+    row of the same mesh and options."""
+    clean = next((c for c in rows if c["condition"] == "clean" and c["mesh"] == r["mesh"]
+                  and all(_same(c[k], r[k]) for k in _IMPERFECT_OPTIONS)), None)
+    cd, f1 = _num(r["cd"]), _num(r["f1"])
+    cd0, f10 = (_num(clean["cd"]), _num(clean["f1"])) if clean else (None, None)
+    ratio = "-" if cd is None or not cd0 else f"{cd / cd0:.2f}"
+    diff = "-" if f1 is None or f10 is None else f"{f1 - f10:+.3f}"
+    return [r["mesh"], r["condition"], fmt(r["cd"], ".3g"), ratio, fmt(r["f1"], ".3f"), diff,
+            fmt(r["sa_lt_10deg_pct"], ".2f"), f"{_int(r['non_manifold_edges'])} / {_int(r['non_manifold_vertices'])}",
+            _int(r["components"]), _int(r["faces"]), fmt(r["mask_iou"], ".3f"), fmt(r["heldout_mask_iou"], ".3f")]
+
+
+IMPERFECT_HEADER = ["mesh", "condition", "CD", "CD / clean", "F1", "F1 - clean", "SA<10 %", "non-manifold e / v",
+                    "components", "faces", "mask IoU", "held-out IoU"]
+
+
+def _imperfect_text(doc_prefix) -> str:
+    meaning = "; ".join(f"`{c}`: {IMPERFECT_MEANING[c]}" for c in IMPERFECT_CONDITIONS)
+    return (
+        "Each mesh is rendered once from a Fibonacci rig at the fit's default rig's distance and fov, at "
+        "the source size (square), its masks binarised (a photograph's cut-out is binary); each condition "
+        "corrupts the masks or the cameras (`mi_flexicubes.recon.corrupt`, seeded), writes them as an image "
+        "folder in the project's `cameras.json` format (8-bit PNG masks) and fits from it with masks only "
+        "(no depth: photographs have none), the library area-resampling the masks to the fit's image size. "
+        "`clean` thus also measures images much larger than the fit's (e.g. 512^2 masks fitted at 128^2). "
+        f"Conditions: {meaning}. Scored against the reference with the metrics of "
+        f"[metrics.md]({doc_prefix}{METRICS_DOC}); `CD / clean` and `F1 - clean` against the `clean` row of the "
+        "same mesh and options; `mask IoU` on the training views against the (corrupted) masks fitted, "
+        "`held-out IoU` where views were held out (`--holdout`).")
+
+
+def imperfect_table(rows) -> str:
+    lines = ["# Fits from imperfect data", "",
+             "Generated from `fit_imperfect.csv` by `scripts/bench_imperfect.py --tables`; do not edit by hand. "
+             + _imperfect_text("../"), ""]
+    if not rows:
+        lines.append("Not measured yet (`scripts/bench_imperfect.py --runs RUNS`).")
+    else:
+        body = [[_imperfect_options(r), r["date"]] + _imperfect_cells(r, rows) + [fmt(r["seconds"], ".0f")]
+                for r in _imperfect_sorted(rows)]
+        lines += _table(["options", "date"] + IMPERFECT_HEADER + ["seconds"], body)
+    return "\n".join(lines) + "\n"
+
+
+def imperfect_headline(rows, results=RESULTS) -> str:
+    title = "## Fits from imperfect masks and cameras"
+    pick = [r for r in rows if all(_same(r[k], v) for k, v in IMPERFECT_HEADLINE.items())]
+    if not pick:
+        return (f"{title}\n\nNot measured yet at {_imperfect_options(IMPERFECT_HEADLINE)} "
+                "(`scripts/bench_imperfect.py --runs RUNS`); other options: "
+                "[results/fit_imperfect.md](results/fit_imperfect.md).")
+    when = sorted({r["date"] for r in pick})
+    lines = [title, "",
+             "Generated from `docs/results/fit_imperfect.csv` by `scripts/bench_imperfect.py --tables` "
+             f"(measured {', '.join(when)}). {_imperfect_options(pick[0])}. " + _imperfect_text("")
+             + " Every option set: [results/fit_imperfect.md](results/fit_imperfect.md).", "",
+             *_table(IMPERFECT_HEADER, [_imperfect_cells(r, pick) for r in _imperfect_sorted(pick)])]
+    return "\n".join(lines)
+
+
 #: kind -> (docs/results/<kind>.md generator or None, [(benchmarks.md section, generator)])
 TABLES = {
     "fit_timing": (None, [("fit-timing", timing_headline)]),
@@ -595,6 +703,7 @@ TABLES = {
     "octree": (None, [("octree", octree_section)]),
     "untangle": (None, [("tets-untangle", untangle_section)]),
     "kaolin_tets": (None, [("tets", kaolin_tets_section)]),
+    "fit_imperfect": (imperfect_table, [("fit-imperfect", imperfect_headline)]),
 }
 
 

@@ -23,7 +23,7 @@ LAYERS = [
                                                         "recon.progress"}),
     ("reconstruction: cameras, references, losses, diagnostics", {"recon.cameras", "recon.formats",
                                                                   "recon.references", "recon.losses",
-                                                                  "recon.diagnostics"}),
+                                                                  "recon.diagnostics", "recon.corrupt"}),
     ("reconstruction: the loop and the outputs", {"recon.loop", "recon.outputs"}),
     ("reconstruction: the run", {"recon.run"}),
     ("reconstruction", {"fit"}),
