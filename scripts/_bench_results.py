@@ -11,6 +11,8 @@ from __future__ import annotations
 import csv
 import os
 
+import numpy as np
+
 from _bench_doc import DOC, write_section
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -27,6 +29,9 @@ OPTIONS = ["res", "iters", "views", "batch", "image_size", "depth", "depth_loss"
 #: 8 per iteration, the fit's other defaults
 HEADLINE = dict(res="64", iters="1000", views="64", batch="8", image_size="128", depth="True", depth_loss="norm",
                 w_dev="0.5")
+
+#: the options recorded with a colour measurement
+COLOR_OPTIONS = ["res", "iters", "views", "batch", "image_size", "holdout", "depth", "color"]
 
 COLUMNS = {
     "fit_timing": ["date", "machine", "load_1min", "mesh", "res", "views", "batch", "image_size", "depth_loss",
@@ -54,6 +59,9 @@ COLUMNS = {
                     "boundary_over_surface", "longest_edge_cells", "inverted_remaining", "at_self_intersection"],
     "plugin": ["date", "machine", "load_1min", "measurement", "scene", "res", "image_size", "views", "integrator",
                "pattern", "seconds", "vertices"],
+    "fit_color": ["date", "mesh"] + COLOR_OPTIONS + [
+        "cd", "f1", "sa_lt_10deg_pct", "non_manifold_edges", "non_manifold_vertices", "components", "faces",
+        "mask_iou", "heldout_mask_iou", "psnr", "heldout_psnr", "seconds"],
     "fit_imperfect": ["date", "mesh", "condition", "res", "iters", "views", "batch", "image_size", "source_size",
                       "cd", "f1", "sa_lt_10deg_pct", "non_manifold_edges", "non_manifold_vertices", "components",
                       "faces", "mask_iou", "heldout_mask_iou", "seconds"],
@@ -67,7 +75,7 @@ KINDS = {"bench_fit_timing": ["fit_timing"], "bench_fit_quality": ["fit_quality"
          "bench_edge_sites": ["edge_seeds", "edge_sites"], "bench_plugin": ["plugin"],
          "bench_extract": ["extract", "extract_phases"], "bench_octree": ["octree"],
          "bench_untangle": ["untangle"], "compare_kaolin_tets": ["kaolin_tets"],
-         "bench_imperfect": ["fit_imperfect"]}
+         "bench_imperfect": ["fit_imperfect"], "bench_color": ["fit_color"]}
 
 
 def csv_path(kind, results=RESULTS):
@@ -690,10 +698,106 @@ def imperfect_headline(rows, results=RESULTS) -> str:
     return "\n".join(lines)
 
 
+# -- masks only against masks and depth (scripts/bench_fit_quality.py) --------------
+
+#: the options of the masks-only table besides views, batch and depth
+MASKS_ONLY_FIXED = dict(res="64", iters="1000", image_size="128", depth_loss="norm", w_dev="0.5", w_sdf="0")
+
+
+def masks_only_headline(rows, results=RESULTS) -> str:
+    """Per mesh with a masks-only fit: each view count measured, masks only
+    beside masks and depth (the SDF loss off: photographs have no reference
+    mesh)."""
+    meshes = []
+    for r in rows:
+        if r.get("depth") == "False" and all(_same(r[k], v) for k, v in MASKS_ONLY_FIXED.items()):
+            if r["mesh"] not in meshes:
+                meshes.append(r["mesh"])
+    pick = [r for r in rows if r["mesh"] in meshes and all(_same(r[k], v) for k, v in MASKS_ONLY_FIXED.items())]
+    title = "## Masks only against masks and depth"
+    if not pick:
+        return f"{title}\n\nNot measured yet (`scripts/bench_fit_quality.py --options masks-only`)."
+    views = sorted({int(r["views"]) for r in pick})
+    order = {m: i for i, m in enumerate(meshes)}
+    pick.sort(key=lambda r: (order[r["mesh"]], int(r["views"]), r.get("depth") == "False"))
+    body = [[r["mesh"], f"{r['views']} ({r['batch']})", "masks only" if r.get("depth") == "False" else
+             "masks + depth", fmt(r["cd"], ".3g"), fmt(r["f1"], ".3f"), fmt(r["ecd"], ".3g"), fmt(r["ef1"], ".2f"),
+             fmt(r["sa_lt_10deg_pct"], ".2f"), f"{_int(r['non_manifold_edges'])} / {_int(r['non_manifold_vertices'])}",
+             _int(r["faces"])] for r in pick]
+    means = []
+    for v in views:
+        for depth in ("True", "False"):
+            sel = [r for r in pick if int(r["views"]) == v and r.get("depth", "True") == depth]
+            if len({r["mesh"] for r in sel}) == len(meshes):
+                mean = lambda k: f"{np.mean([float(r[k]) for r in sel]):.3g}"  # noqa: E731
+                means.append([f"mean of {len(meshes)}", str(v), "masks only" if depth == "False" else
+                              "masks + depth", mean("cd"), f"{np.mean([float(r['f1']) for r in sel]):.3f}", "-", "-",
+                              f"{np.mean([float(r['sa_lt_10deg_pct']) for r in sel]):.2f}", "-", "-"])
+    when = sorted({r["date"] for r in pick if r.get("depth") == "False"})
+    lines = [
+        title, "",
+        "Generated from `docs/results/fit_quality.csv` by `scripts/bench_fit_quality.py --tables` (masks-only "
+        f"fits measured {', '.join(when)}; the masks + depth rows are the quality table's). "
+        "64^3, 1000 iterations, 128^2 images, L_dev 0.5, no SDF loss; `views (batch)`: the rig's views and "
+        "those rendered per iteration. Metrics: [metrics.md](metrics.md) (ECD and EF1 count only on the "
+        "shapes with enough reference edge points; spot has 9). A silhouette cannot see a concavity that "
+        "no view sees through (the visual hull's limit): without depth, those stay filled; "
+        "[photogrammetry.md](photogrammetry.md#masks-only) shows where. A mean is given where every mesh "
+        "has the row.", "",
+        *_table(["mesh", "views (batch)", "images", "CD", "F1", "ECD", "EF1", "SA<10 %", "non-manifold e / v",
+                 "faces"], body + means)]
+    return "\n".join(lines)
+
+
+# -- colour (scripts/bench_color.py) --------------------------------------------------
+
+
+
+def _color_cells(r) -> list:
+    return [r["mesh"], "yes" if r["color"] == "True" else "no", fmt(r["cd"], ".3g"), fmt(r["f1"], ".3f"),
+            fmt(r["sa_lt_10deg_pct"], ".2f"), f"{_int(r['non_manifold_edges'])} / {_int(r['non_manifold_vertices'])}",
+            _int(r["components"]), fmt(r["mask_iou"], ".3f"), fmt(r["heldout_mask_iou"], ".3f"),
+            fmt(r["psnr"], ".2f"), fmt(r["heldout_psnr"], ".2f"), fmt(r["seconds"], ".0f")]
+
+
+COLOR_HEADER = ["mesh", "RGB loss", "CD", "F1", "SA<10 %", "non-manifold e / v", "components", "mask IoU",
+                "held-out IoU", "PSNR", "held-out PSNR", "seconds"]
+
+
+def _color_text(rows) -> str:
+    r = rows[0]
+    return (f"{r['res']}^3, {r['iters']} iterations, {r['views']} views (every {r['holdout']}th held out: "
+            f"trained on the others, {r['batch']} per iteration), {r['image_size']}^2, masks only (no depth) with "
+            "and without the RGB loss (`--color`). The references: the shared meshes with a smooth colour "
+            "painted on (`scripts/bench_color.py`: a sine of the position per channel), rendered diffuse under "
+            "the white constant environment; PSNR on sRGB images, the whole image (the object on white), "
+            "rendered at 64 samples per pixel. `mask IoU` and `PSNR` on the training views, `held-out` on "
+            "the others. Without the RGB loss the colour is not fitted, so its PSNR is not measured.")
+
+
+def color_table(rows) -> str:
+    lines = ["# Colour fitted with the shape", "",
+             "Generated from `fit_color.csv` by `scripts/bench_color.py --tables`; do not edit by hand.", ""]
+    if not rows:
+        return "\n".join(lines + ["Not measured yet (`scripts/bench_color.py --runs RUNS`)."]) + "\n"
+    lines += [_color_text(rows), "", *_table(["date"] + COLOR_HEADER, [[r["date"]] + _color_cells(r) for r in rows])]
+    return "\n".join(lines) + "\n"
+
+
+def color_headline(rows, results=RESULTS) -> str:
+    title = "## Colour: held-out PSNR and the geometry with and without the RGB loss"
+    if not rows:
+        return f"{title}\n\nNot measured yet (`scripts/bench_color.py --runs RUNS`)."
+    when = sorted({r["date"] for r in rows})
+    return "\n".join([title, "", "Generated from `docs/results/fit_color.csv` by `scripts/bench_color.py --tables` "
+                      f"(measured {', '.join(when)}). " + _color_text(rows), "",
+                      *_table(COLOR_HEADER, [_color_cells(r) for r in rows])])
+
+
 #: kind -> (docs/results/<kind>.md generator or None, [(benchmarks.md section, generator)])
 TABLES = {
     "fit_timing": (None, [("fit-timing", timing_headline)]),
-    "fit_quality": (quality_table, [("fit-quality", quality_headline)]),
+    "fit_quality": (quality_table, [("fit-quality", quality_headline), ("fit-masks-only", masks_only_headline)]),
     "metric_floor": (floor_table, []),
     "edge_seeds": (seeds_table, []),
     "edge_sites": (sites_table, []),
@@ -704,6 +808,7 @@ TABLES = {
     "untangle": (None, [("tets-untangle", untangle_section)]),
     "kaolin_tets": (None, [("tets", kaolin_tets_section)]),
     "fit_imperfect": (imperfect_table, [("fit-imperfect", imperfect_headline)]),
+    "fit_color": (color_table, [("fit-color", color_headline)]),
 }
 
 
