@@ -615,7 +615,7 @@ IMPERFECT_MEANING = {
 }
 
 #: the options of the headline imperfect-data table (docs/benchmarks.md)
-IMPERFECT_HEADLINE = dict(res="64", iters="1000", views="32", batch="8", image_size="128", source_size="512")
+IMPERFECT_HEADLINE = dict(res="64", iters="500", views="32", batch="4", image_size="128", source_size="512")
 _IMPERFECT_OPTIONS = ["res", "iters", "views", "batch", "image_size", "source_size"]
 
 

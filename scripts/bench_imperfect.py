@@ -58,7 +58,7 @@ MIXED_OFFSET = 0.02
 
 #: the fit's options this benchmark sets (FitConfig fields), and its defaults
 FIT_FIELDS = ["res", "iters", "views", "batch", "image_size", "seed", "holdout"]
-FIT_DEFAULTS = dict(res=64, iters=1000, views=32, batch=8, image_size=128, depth=False)
+FIT_DEFAULTS = dict(res=64, iters=500, views=32, batch=4, image_size=128, depth=False)
 
 #: the CSV's key: a new measurement of these replaces the old one
 KEY = ["mesh", "condition", "res", "iters", "views", "batch", "image_size", "source_size"]

@@ -92,7 +92,10 @@ def test_colour_options_are_checked():
     with pytest.raises(ConfigError, match="^color: "):
         validate(FitConfig(color=True, refine_at=(5,), iters=10))
     with pytest.raises(ConfigError, match="^w_rgb: "):
-        validate(FitConfig(w_rgb=-1.0))
+        validate(FitConfig(w_rgb=-1.0, color=True))
+    for name in ("w_rgb", "lr_color"):  # set without --color: said, not ignored
+        with pytest.raises(ConfigError, match=f"^{name}: acts only with color"):
+            validate(FitConfig(**{name: 0.5}))
 
 
 # -- a Mitsuba user's own loop ------------------------------------------------------
@@ -111,21 +114,22 @@ def test_a_mitsuba_users_loop_fits_the_colour_of_a_flexicubes_shape():
     integrator = mi.load_dict(R.color_integrator())
     photos = [R.render_color(ref, i, integrator, spp=64, seed=i) for i in range(len(cams))]
 
-    scene = mi.load_dict(R.mask_scene_dict({"type": "flexicubes", "resolution": 8, "training": True}, cams,
-                                           color=True))
+    cameras = cams
+    scene = mi.load_dict(R.mask_scene_dict({"type": "flexicubes", "resolution": 8}, cameras, color=True))
     shape = scene.shapes()[0]
     field = ColorField(shape.fc.grid)
-    field.write(shape)  # the attribute exists before the first render
+    field.write(shape)  # the attribute must exist before the first render
     params = mi.traverse(scene)
     opt = mi.ad.Adam(lr=0.1)
     opt["color"] = field.raw
     losses = []
-    for it in range(25):
+    for it in range(25):  # the loop of docs/mitsuba.md, "Colour in your own loop"
+        params.update(opt)
         field.write(shape, opt["color"])
-        loss = mi.Float(0.0)
-        for i in range(len(cams)):
-            img = R.render_color(scene, i, integrator, params, spp=4, seed=100 * it + i)
-            loss += dr.mean(dr.abs(img.array - photos[i].array)) / len(cams)
+        loss = 0
+        for i in range(len(cameras)):
+            img = R.render_color(scene, i, integrator, params, spp=4, seed=it * len(cameras) + i)
+            loss += dr.mean(dr.abs(img.array - photos[i].array)) / len(cameras)
         dr.backward(loss)
         opt.step()
         losses.append(float(loss[0]))
@@ -179,6 +183,7 @@ def test_a_colour_fit_writes_a_coloured_mesh_close_to_the_reference(ball_fit):
     for i in rep["heldout_views"]:
         assert os.path.isfile(d / "run" / "renders" / f"rgb_{i:03d}.png")
     assert "rgb" in rep["history_columns"] and rep["final_losses"]["rgb"] > 0
+    assert rep["inputs"] == {"views": 8, "training_views": 6, "depth": True, "color": True}
 
 
 def test_a_colour_fit_resumes(ball_fit, tmp_path):

@@ -176,8 +176,11 @@ def test_output_folder_guard(tmp_path):
     before = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
     with pytest.raises(RunError, match="already holds this run"):
         Reconstruction(SPOT, str(out), small(iters=2, snapshot_every=0))
-    with pytest.raises(RunError, match="another run .*options differ: seed 0 there, 5 here"):
+    with pytest.raises(RunError, match="another run .*options differ: seed 0 there, 5 here.*choose another folder"):
         Reconstruction(SPOT, str(out), small(iters=2, snapshot_every=0, seed=5))
+    # asked to resume with other options: told to repeat the run's own
+    with pytest.raises(RunError, match="another run .*seed 0 there, 5 here.*repeat its options .* with --resume"):
+        Reconstruction(SPOT, str(out), small(iters=2, snapshot_every=0, seed=5), resume=True)
     other = tmp_path / "other"
     other.mkdir()
     (other / "notes.txt").write_text("mine")

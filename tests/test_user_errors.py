@@ -246,3 +246,30 @@ def test_sigint_during_start_up_exits_130_with_a_true_hint(tmp_path):
     assert p.returncode == 130, err
     assert "interrupted before the first checkpoint" in err and "Traceback" not in err
     assert not out.exists()  # a new folder: removed again, as the message says
+
+
+@pytest.mark.slow
+def test_sigint_between_iterations_keeps_the_iterations_done(tmp_path):
+    """Ctrl-C before the first checkpoint is due: a checkpoint of the
+    iterations done is written, the hint says --resume, and the resumed run
+    continues from there to the end."""
+    out = tmp_path / "o"
+    cmd = [sys.executable, "-m", "mi_flexicubes", "fit", SPOT, "--out", str(out), "--res", "12", "--views", "4",
+           "--image-size", "32", "--iters", "400", "--checkpoint-every", "1000", "--snapshot-every", "0"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = p.stderr.readline()
+    while line and not line.startswith("[fit] 1/400"):  # the first iteration's progress line
+        line = p.stderr.readline()
+    assert line, p.communicate()
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=240)
+    assert p.returncode == 130, err
+    assert "--resume" in err and "Traceback" not in err, err
+    import numpy as np
+
+    done = int(np.load(out / "checkpoint.npz")["iteration"]) + 1
+    assert 1 <= done < 400
+    r = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    h = np.loadtxt(out / "losses.csv", delimiter=",", skiprows=1)
+    assert len(h) == 400 and np.array_equal(h[:, 0], np.arange(400))

@@ -217,8 +217,11 @@ def validate(cfg: FitConfig) -> FitConfig:
         raise ConfigError("drop_bubbles", "needs the uniform grid (six axis neighbours per vertex); on the "
                           "octree of refine_at it is not implemented")
     if cfg.color and cfg.refine_at:
-        raise ConfigError("color", "the colour field lives on the uniform grid; with the octree of refine_at "
-                          "it is not implemented")
+        raise ConfigError("color", "the colour field lives on the uniform grid; with an octree (refine_at, "
+                          "--refine-at) it is not implemented")
+    for name in ("w_rgb", "lr_color"):
+        if not cfg.color and getattr(cfg, name) != getattr(FitConfig, name):
+            raise ConfigError(name, f"acts only with color (--color); got {getattr(cfg, name)!r} without it")
     if cfg.tets and cfg.refine_at:
         raise ConfigError("tets", "tetrahedral output needs the uniform grid; on the octree of refine_at "
                           "it is not implemented")

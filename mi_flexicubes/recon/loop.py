@@ -249,15 +249,24 @@ class Loop:
             checkpoint_file: str | None = None) -> None:
         """Iterations :attr:`start` to ``iters``: refinements at ``refine_at``,
         :meth:`step`, ``snapshot(it)`` every ``snapshot_every`` and
-        ``checkpoint(it)`` every ``checkpoint_every`` iterations and at the
-        end (``checkpoint_file``: the file it writes, named in errors), a
+        ``checkpoint(it)`` every ``checkpoint_every`` iterations, at the
+        end and when interrupted between iterations (``checkpoint_file``:
+        the file it writes, named in errors), a
         progress bar. KeyboardInterrupt after iteration ``stop_after`` (and
         at SIGINT, :func:`~.progress.deferred_interrupts`); RunError when
         the surface vanishes."""
         cfg = self.cfg
         bar = Progress(cfg.iters, self.start) if progress else None
+        saved = self.start - 1  # the last iteration a checkpoint holds (or the start's)
         for it in range(self.start, cfg.iters):
-            poll_interrupt()
+            try:
+                poll_interrupt()
+            except KeyboardInterrupt:
+                # interrupted between iterations: keep what was done since
+                # the last checkpoint (the state is that of a finished step)
+                if checkpoint is not None and it - 1 > saved:
+                    checkpoint(it - 1)
+                raise
             if it in cfg.refine_at:
                 n_split = self.refine()
                 if progress:
@@ -277,5 +286,6 @@ class Loop:
                 snapshot(it)
             if checkpoint is not None and ((it + 1) % cfg.checkpoint_every == 0 or it + 1 == cfg.iters):
                 checkpoint(it)
+                saved = it
             if stop_after is not None and it + 1 >= stop_after and it + 1 < cfg.iters:
                 raise KeyboardInterrupt(f"stopped after iteration {it + 1}")

@@ -210,10 +210,12 @@ def color_scores(run, views, spp: int = 64) -> list:
             img = np.asarray(R.render_color(run.scene, int(i), integrator, spp=spp, seed=int(i)).numpy(), np.float32)
             ref = np.asarray(run.ref_rgb[int(i)], np.float32)
             out.append(psnr(img, ref))
-            pair = np.concatenate([linear_to_srgb(ref), linear_to_srgb(img)], 1)
-            k = max(1, -(-PICTURE_SIZE // pair.shape[0]))
-            P.write_png(os.path.join(d, f"rgb_{int(i):03d}.png"),
-                        np.round(np.repeat(np.repeat(pair, k, 0), k, 1) * 255).astype(np.uint8))
+            k = max(1, -(-PICTURE_SIZE // ref.shape[0]))
+            up = [np.round(np.repeat(np.repeat(linear_to_srgb(a), k, 0), k, 1) * 255).astype(np.uint8)
+                  for a in (ref, img)]
+            held = "" if int(i) in set(int(t) for t in run.train) else ", held out"
+            panels = [P.label(up[0], f"photo, view {int(i)}{held}"), P.label(up[1], f"fit, PSNR {out[-1]:.1f} dB")]
+            P.write_png(os.path.join(d, f"rgb_{int(i):03d}.png"), P.grid(panels, cols=2))
     return out
 
 
@@ -263,7 +265,10 @@ def finish(run) -> dict:
     history = run.loop.history
     report = {"iterations": cfg.iters, "history_columns": list(HISTORY_COLUMNS),
               "final_losses": dict(zip(HISTORY_COLUMNS, history[-1])) if history else None,
-              "faces": int(len(f)), "vertices": int(len(v)), "config": as_dict(cfg)}
+              "faces": int(len(f)), "vertices": int(len(v)), "config": as_dict(cfg),
+              # what the fit used (the config's views and depth describe a reference mesh's renders)
+              "inputs": {"views": len(run.cameras), "training_views": int(len(run.train)),
+                         "depth": run.ref_depth is not None, "color": run.appearance is not None}}
     if run.ref_mesh is not None:
         from ..metrics import mesh_metrics
 

@@ -175,8 +175,10 @@ class RunFolder:
                                "(nothing was changed)") from None
             old = old.get("run") if isinstance(old, dict) else None
             if not same_run(old, self.identity):
+                advice = ("to continue it, repeat its options (run.json records them) with --resume"
+                          if resume else "choose another folder")
                 raise RunError(f"out: {out} holds another run ({run_difference(old, self.identity)}); "
-                               "choose another folder (nothing was changed)")
+                               f"{advice} (nothing was changed)")
             if not os.path.isfile(self.checkpoint):
                 # this run never reached its first checkpoint (its start-up
                 # was interrupted): nothing to keep, start it again
