@@ -692,7 +692,7 @@ def imperfect_headline(rows, results=RESULTS) -> str:
     when = sorted({r["date"] for r in pick})
     lines = [title, "",
              "Generated from `docs/results/fit_imperfect.csv` by `scripts/bench_imperfect.py --tables` "
-             f"(measured {', '.join(when)}). {_imperfect_options(pick[0])}. " + _imperfect_text("")
+             f"(measured {', '.join(when)}). {_imperfect_options(pick[0])} " + _imperfect_text("")
              + " Every option set: [results/fit_imperfect.md](results/fit_imperfect.md).", "",
              *_table(IMPERFECT_HEADER, [_imperfect_cells(r, pick) for r in _imperfect_sorted(pick)])]
     return "\n".join(lines)

@@ -17,7 +17,7 @@ DOC = os.path.join(ROOT, "docs", "benchmarks.md")
 #: the scripts whose --tables write the tables generated from docs/results
 SCRIPTS = ("bench_extract.py", "bench_mesh_extract.py", "bench_fit_timing.py", "bench_fit_quality.py",
            "bench_edge_sites.py", "bench_plugin.py", "bench_octree.py", "bench_untangle.py", "compare_kaolin_tets.py",
-           "bench_imperfect.py")
+           "bench_imperfect.py", "bench_color.py")
 
 
 def _regenerate(tmp_path):
