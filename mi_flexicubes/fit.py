@@ -8,7 +8,7 @@ match the references:
 .. math::
     L = \lambda_m \lVert M - \hat M \rVert_1 + \lambda_d L_{depth}(D, \hat D)
       + \lambda_{dev} \overline{L_{dev}} + \lambda_{sign}(t) L_{sign}
-      + \lambda_w L_w \;[+\; \lambda_{sdf} L_{sdf}]
+      + \lambda_w L_w \;[+\; \lambda_{sdf} L_{sdf}] \;[+\; \lambda_{rgb} \lVert C - \hat C \rVert_1]
 
 * masks ``M`` from ``prb_projective`` (silhouette gradients), depth ``D``
   through a differentiable ray-triangle intersection (:mod:`.render`), on
@@ -44,6 +44,11 @@ match the references:
   benchmark code does, at ``sdf_samples`` points (1000: half uniform in the
   box, half surface samples moved by N(0, 0.05^2)); its gradient reaches the
   parameters through the mesh vertices.
+
+* with ``color``: the colour renders ``C`` of a diffuse colour field
+  (:mod:`.recon.appearance`: one bounce of the white constant
+  environment, ``prb_projective``) against the photos ``\hat C`` (linear
+  RGB on white), weight ``w_rgb``; the field is optimised with the shape.
 
 Adam with learning rates scaled by ``10^(-lr_decay it)`` (the paper's code:
 ``lr_decay`` = 2e-4; 0 keeps them constant).
