@@ -36,6 +36,9 @@ about ``sqrt(area / n_points)`` apart (3e-3 for a unit-diagonal block), see
 * **IN>5**: percentage of A's sample points whose normal deviates by more than
   5 degrees from the normal at the nearest point of B.
 * **SA<10**: percentage of A's triangles with a smallest angle below 10 degrees.
+* **far**: ``far_pct``, percentage of A's sample points (of its area) more
+  than ``far`` (0.01) from B's nearest sample: surface the reference does
+  not have (an open scan's filled pocket, a masks-only fit's concavity).
 * non-manifold edges (in more than two triangles), non-manifold vertices
   (whose triangles form more than one fan), boundary edges.
 * components: connected components of A's triangles (sharing a vertex,
@@ -234,7 +237,7 @@ def self_intersecting_edges(v, f) -> int:
 
 def mesh_metrics(v, f, v_ref, f_ref, n_points: int = 100_000, tau: float = 0.003,
                  tau_edge: float = 0.005, edge_radius: float = 0.004, edge_cos: float = 0.2,
-                 normalize: str | None = "diagonal", seed: int = 0) -> dict:
+                 normalize: str | None = "diagonal", seed: int = 0, far: float = 0.01) -> dict:
     """All metrics of the module docstring for reconstruction (v (V, 3), f
     (F, 3)) against the reference (v_ref, f_ref). Distances are in the frame
     chosen by ``normalize`` (``"diagonal"``: the reference's bounding-box
@@ -248,7 +251,7 @@ def mesh_metrics(v, f, v_ref, f_ref, n_points: int = 100_000, tau: float = 0.003
     db, _ = cKDTree(pa).query(pb)
     out = dict(normalize=normalize, scale=float(scale),
                cd=float(np.mean(da ** 2) + np.mean(db ** 2)), cd_l1=float(np.mean(da) + np.mean(db)),
-               f1=_f1(da, db, tau))
+               f1=_f1(da, db, tau), far_pct=float(100 * np.mean(da > far)))
     out.update(_edge_scores(pa, na, pb, nb, tau_edge, edge_radius, edge_cos))
     cos = np.abs(np.einsum("ij,ij->i", na, nb[ja]))
     out["in_gt_5deg_pct"] = float(100 * np.mean(cos < np.cos(np.radians(5.0))))

@@ -703,6 +703,12 @@ def imperfect_headline(rows, results=RESULTS) -> str:
 #: the options of the masks-only table besides views, batch and depth
 MASKS_ONLY_FIXED = dict(res="64", iters="1000", image_size="128", depth_loss="norm", w_dev="0.5", w_sdf="0")
 
+#: the (views, batch) of each view count in that table
+MASKS_ONLY_RIGS = {("8", "4"), ("32", "8"), ("64", "8")}
+
+#: the options of the masks-only option comparison besides batch and L_dev
+MASKS_ONLY_OPTIONS_FIXED = dict(res="64", iters="1000", views="64", image_size="128", depth="False", w_sdf="0")
+
 
 def masks_only_headline(rows, results=RESULTS) -> str:
     """Per mesh with a masks-only fit: each view count measured, masks only
@@ -713,10 +719,11 @@ def masks_only_headline(rows, results=RESULTS) -> str:
         if r.get("depth") == "False" and all(_same(r[k], v) for k, v in MASKS_ONLY_FIXED.items()):
             if r["mesh"] not in meshes:
                 meshes.append(r["mesh"])
-    pick = [r for r in rows if r["mesh"] in meshes and all(_same(r[k], v) for k, v in MASKS_ONLY_FIXED.items())]
+    pick = [r for r in rows if r["mesh"] in meshes and all(_same(r[k], v) for k, v in MASKS_ONLY_FIXED.items())
+            and (r["views"], r["batch"]) in MASKS_ONLY_RIGS]
     title = "## Masks only against masks and depth"
     if not pick:
-        return f"{title}\n\nNot measured yet (`scripts/bench_fit_quality.py --options masks-only`)."
+        return f"{title}\n\nNot measured yet (`scripts/bench_fit_quality.py --options masks-only`, and `8-views-masks-only`, `32-views-masks-only`)."
     views = sorted({int(r["views"]) for r in pick})
     order = {m: i for i, m in enumerate(meshes)}
     pick.sort(key=lambda r: (order[r["mesh"]], int(r["views"]), r.get("depth") == "False"))
@@ -747,6 +754,48 @@ def masks_only_headline(rows, results=RESULTS) -> str:
         *_table(["mesh", "views (batch)", "images", "CD", "F1", "ECD", "EF1", "SA<10 %", "non-manifold e / v",
                  "faces"], body + means)]
     return "\n".join(lines)
+
+
+def masks_only_options_headline(rows, results=RESULTS) -> str:
+    """Masks-only fits at 64 views with each batch and L_dev weight
+    measured, on the meshes measured with more than one: what the
+    masks-only defaults (``config.AUTO``) were chosen from."""
+    pick = [r for r in rows if all(_same(r[k], v) for k, v in MASKS_ONLY_OPTIONS_FIXED.items())]
+    opts = lambda r: (int(r["batch"]), float(r["w_dev"]))  # noqa: E731
+    per_mesh = {}
+    for r in pick:
+        per_mesh.setdefault(r["mesh"], set()).add(opts(r))
+    meshes = [m for m in dict.fromkeys(r["mesh"] for r in pick) if len(per_mesh[m]) > 1]
+    pick = [r for r in pick if r["mesh"] in meshes]
+    title = "## Masks-only options"
+    if not pick:
+        return (f"{title}\n\nNot measured yet (`scripts/bench_fit_quality.py --options masks-only --sdf-weights 0`, "
+                "with `--batch` or `--w-dev`).")
+    order = {m: i for i, m in enumerate(meshes)}
+    pick.sort(key=lambda r: (opts(r), order[r["mesh"]]))
+    body = [[r["mesh"], r["batch"], _g(r["w_dev"]), fmt(r["cd"], ".3g"), fmt(r["f1"], ".3f"),
+             fmt(r["sa_lt_10deg_pct"], ".2f"), f"{_int(r['non_manifold_edges'])} / {_int(r['non_manifold_vertices'])}",
+             _int(r["faces"])] for r in pick]
+    means = []
+    for o in sorted({opts(r) for r in pick}):
+        sel = [r for r in pick if opts(r) == o]
+        if len({r["mesh"] for r in sel}) == len(meshes):
+            means.append([f"mean of {len(meshes)}", str(o[0]), f"{o[1]:g}", f"{np.mean([float(r['cd']) for r in sel]):.3g}",
+                          f"{np.mean([float(r['f1']) for r in sel]):.3f}",
+                          f"{np.mean([float(r['sa_lt_10deg_pct']) for r in sel]):.2f}", "-", "-"])
+    full = {o for o in {opts(r) for r in pick} if len({r["mesh"] for r in pick if opts(r) == o}) == len(meshes)}
+    best = min(full, key=lambda o: np.mean([float(r["cd"]) for r in pick if opts(r) == o]), default=None)
+    best_f1 = max(full, key=lambda o: np.mean([float(r["f1"]) for r in pick if opts(r) == o]), default=None)
+    when = sorted({r["date"] for r in pick})
+    return "\n".join([
+        title, "",
+        "Generated from `docs/results/fit_quality.csv` by `scripts/bench_fit_quality.py --tables` (measured "
+        f"{', '.join(when)}). Masks only (no depth), 64 views, 64^3, 1000 iterations, 128^2 images, no SDF loss; "
+        "`batch`: the views rendered per iteration, `L_dev`: its weight. "
+        + (f"The highest mean F1: batch {best_f1[0]}, L_dev {best_f1[1]:g}; the lowest mean CD: batch {best[0]}, "
+           f"L_dev {best[1]:g} (block's CD is mostly its pockets, which no silhouette sees). " if best else "")
+        + "The masks-only defaults: batch 8 (`config.AUTO`), L_dev 0.5 (the fit's).", "",
+        *_table(["mesh", "batch", "L_dev", "CD", "F1", "SA<10 %", "non-manifold e / v", "faces"], body + means)])
 
 
 # -- colour (scripts/bench_color.py) --------------------------------------------------
@@ -797,7 +846,8 @@ def color_headline(rows, results=RESULTS) -> str:
 #: kind -> (docs/results/<kind>.md generator or None, [(benchmarks.md section, generator)])
 TABLES = {
     "fit_timing": (None, [("fit-timing", timing_headline)]),
-    "fit_quality": (quality_table, [("fit-quality", quality_headline), ("fit-masks-only", masks_only_headline)]),
+    "fit_quality": (quality_table, [("fit-quality", quality_headline), ("fit-masks-only", masks_only_headline),
+                                    ("fit-masks-only-options", masks_only_options_headline)]),
     "metric_floor": (floor_table, []),
     "edge_seeds": (seeds_table, []),
     "edge_sites": (sites_table, []),

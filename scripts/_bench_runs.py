@@ -118,7 +118,9 @@ OPTION_SETS = {
     "64-views-256px": dict(views=64, batch=8, image_size=256),
     "64-views-dev4": dict(views=64, batch=8, w_dev=4.0),
     "64-views-res128": dict(views=64, batch=8, res=128),
+    # the fit's masks-only defaults (config.AUTO: 64 views, 8 per iteration)
     "masks-only": dict(depth=False),
+    "8-views-masks-only": dict(views=8, batch=4, depth=False),
     "32-views": dict(views=32, batch=8),
     "32-views-masks-only": dict(views=32, batch=8, depth=False),
     "64-views-masks-only": dict(views=64, batch=8, depth=False),
@@ -145,12 +147,13 @@ def add_fit_options(ap) -> None:
 def configs(ap, a) -> list:
     """The FitConfig of each SDF weight for the parsed options ``a``
     (``ap.error`` naming the flag where one is out of its bounds)."""
-    from mi_flexicubes.recon.config import ConfigError, flag, from_arguments
+    from mi_flexicubes.recon.config import ConfigError, flag, from_arguments, resolved
 
     out = []
     for w in a.sdf_weights:
         try:
-            out.append(from_arguments(a, defaults={**OPTION_SETS[a.options], "w_sdf": w}))
+            # "auto" options at their values for the fit's depth (a mesh reference)
+            out.append(resolved(from_arguments(a, defaults={**OPTION_SETS[a.options], "w_sdf": w})))
         except ConfigError as e:
             ap.error(f"{'--sdf-weights' if e.option == 'w_sdf' else flag(e.option)}: {e.expected}")
     return out

@@ -1,6 +1,6 @@
 #!/usr/bin/env python
 """Where a masks-only fit stays filled: the finished runs of
-``bench_fit_quality.py --options masks-only`` (and the 32- and 64-view sets)
+``bench_fit_quality.py --options masks-only`` (64 views; and the 8- and 32-view sets)
 drawn with the surface more than 0.01 from the reference in red.
 
 For each mesh (``--meshes``) and each view count whose masks-only run is in

@@ -111,3 +111,18 @@ def test_self_intersections():
     apart.vertices += [2.0, 0, 0]
     far = trimesh.util.concatenate([a, apart])
     assert self_intersecting_edges(far.vertices, far.faces) == 0
+
+
+def test_far_share_is_the_area_away_from_the_reference():
+    """A sphere with a second, smaller sphere inside it (a filled pocket):
+    far_pct is the inner sphere's share of the area; the sphere alone about 0."""
+    s = trimesh.creation.icosphere(4, radius=0.8)
+    inner = trimesh.creation.icosphere(4, radius=0.4)
+    both = trimesh.util.concatenate([s, inner])
+    # alone only the sampling floor (a sample spacing of 0.006 here) remains
+    assert mesh_metrics(s.vertices, s.faces, s.vertices, s.faces, n_points=30000)["far_pct"] < 0.1
+    m = mesh_metrics(both.vertices, both.faces, s.vertices, s.faces, n_points=30000)
+    # areas 0.8^2 : 0.4^2, so the inner sphere is a fifth of the total
+    assert m["far_pct"] == pytest.approx(20.0, abs=1.5)
+    # a margin wider than the gap (0.4 at radius 0.8, 0.144 in the unit-diagonal frame) counts nothing
+    assert mesh_metrics(both.vertices, both.faces, s.vertices, s.faces, n_points=30000, far=0.2)["far_pct"] == 0.0

@@ -15,7 +15,14 @@ An option's entry in ``metadata``: ``help``; ``kind`` one of ``int``,
 ``float``, ``choice``, ``bool``, ``str``, ``ints`` (a list of integers),
 ``floats`` (``count`` numbers, or none);
 ``min`` / ``max`` (inclusive) or ``gt`` (exclusive lower bound);
-``choices``; ``flag`` (a flag name other than the field's).
+``choices``; ``flag`` (a flag name other than the field's); ``auto`` (the
+default is None, "auto": a value that depends on whether the fit uses depth,
+described by this text and given by :func:`resolved`).
+
+Masks-only fits (no depth) have defaults of their own, :data:`AUTO`: without
+depth the only signal is the silhouettes, so more views see more of the
+surface, and more of them per iteration steady its gradient
+(docs/benchmarks.md, "Masks only against masks and depth").
 """
 
 from __future__ import annotations
@@ -36,6 +43,10 @@ SDF_LOSSES = ("grid", "mesh")
 OUTPUT_OPTIONS = ("tets", "drop_bubbles", "drop_floaters", "min_iou")
 
 
+#: the options whose default depends on the depth: (with depth, masks only)
+AUTO = {"views": (8, 64), "batch": (4, 8)}
+
+
 def _opt(default, help, kind=None, **meta):
     kind = kind or {bool: "bool", int: "int", float: "float", str: "str"}[type(default)]
     if kind in ("ints", "floats"):
@@ -50,11 +61,13 @@ class FitConfig:
 
     res: int = _opt(64, "grid resolution: cubes per axis", min=2, max=MAX_CUBIC_RESOLUTION)
     iters: int = _opt(1000, "optimisation iterations", min=1)
-    views: int = _opt(8, "views rendered of a reference mesh (a Fibonacci sphere of cameras)", min=1)
+    views: int = _opt(None, "views rendered of a reference mesh (a Fibonacci sphere of cameras)", kind="int",
+                      min=1, auto="8 with depth, 64 masks only")
     image_size: int = _opt(128, "width and height of the rendered reference views, in pixels; for an image "
                            "folder the longest side its masks and depth are resampled to (area filtering, "
                            "aspect ratio kept)", min=8, max=4096)
-    batch: int = _opt(4, "views rendered per iteration (random subset)", min=1)
+    batch: int = _opt(None, "views rendered per iteration (random subset)", kind="int", min=1,
+                      auto="4 with depth, 8 masks only (--no-depth, or an image folder without depth)")
     seed: int = _opt(0, "seed of every random choice (views, samples); the same seed repeats a run",
                      min=0, max=2**32 - 1)
     spp: int = _opt(4, "samples per pixel of the mask renders", min=1)
@@ -77,6 +90,10 @@ class FitConfig:
     w_weights: float = _opt(0.1, "weight of the mean |raw alpha, beta| (the paper's benchmark: 0.1)", min=0.0)
     w_sdf: float = _opt(0.0, "weight of the SDF loss against a closed reference mesh (the paper's "
                         "benchmark: 2000; 0: off)", min=0.0)
+    w_free: float = _opt(0.0, "weight of the free-space term: the SDF is kept outside where the training views "
+                         "see through (in front of the reference depth, and the whole ray where the mask is "
+                         "empty); for open scans, whose inside the views see through the openings (0: off)",
+                         min=0.0)
     sdf_loss: str = _opt("grid", "what the SDF loss measures: the interpolated grid SDF (grid) or the signed "
                          "distance to the extracted mesh (mesh, as the paper's benchmark code)",
                          kind="choice", choices=SDF_LOSSES)
@@ -147,6 +164,8 @@ def flag(name: str) -> str:
 def _check_field(f, x) -> None:
     m = f.metadata
     kind = m["kind"]
+    if x is None and "auto" in m:
+        return
     if kind == "bool":
         if not isinstance(x, bool):
             raise ConfigError(f.name, f"expected True or False, got {x!r}")
@@ -228,6 +247,15 @@ def validate(cfg: FitConfig) -> FitConfig:
     return cfg
 
 
+def resolved(cfg: FitConfig, depth: bool | None = None) -> FitConfig:
+    """``cfg`` with each option left at None ("auto", :data:`AUTO`) given
+    its value for a fit with depth (``depth`` True) or masks only; ``depth``
+    defaults to ``cfg.depth`` (right for a reference mesh; an image folder
+    without depth images is fitted masks only whatever ``cfg.depth``)."""
+    depth = cfg.depth if depth is None else depth
+    return replace(cfg, **{k: v[0 if depth else 1] for k, v in AUTO.items() if getattr(cfg, k) is None})
+
+
 def add_arguments(parser, defaults: dict | None = None, only=None) -> None:
     """Add the options' flags to an argparse ``parser`` (``defaults``: other
     defaults than the config's, shown in the help; ``only``: the option names
@@ -240,6 +268,8 @@ def add_arguments(parser, defaults: dict | None = None, only=None) -> None:
         m = f.metadata
         default = defaults.get(f.name, () if m["kind"] in ("ints", "floats") else f.default)
         shown = {(): "none", "": "none"}.get(default, default) if not isinstance(default, bool) else None
+        if default is None and "auto" in m:
+            shown = m["auto"]
         text = m.get("flag_help", m["help"]) if isinstance(default, bool) and default else m["help"]
         if shown is not None and "(default:" not in text:
             text += f" (default: {shown})"

@@ -201,10 +201,10 @@ def color_scores(run, views, spp: int = 64) -> list:
     from .. import render as R
     from .appearance import linear_to_srgb, psnr
 
-    integrator = mi.load_dict(R.color_integrator())
+    integrator = run.loop.color_integrator or mi.load_dict(R.color_integrator())
     d = os.path.join(run.out, "renders")
     os.makedirs(d, exist_ok=True)
-    out = []
+    out, train = [], set(int(t) for t in run.train)
     with dr.suspend_grad():
         for i in views:
             img = np.asarray(R.render_color(run.scene, int(i), integrator, spp=spp, seed=int(i)).numpy(), np.float32)
@@ -213,7 +213,7 @@ def color_scores(run, views, spp: int = 64) -> list:
             k = max(1, -(-PICTURE_SIZE // ref.shape[0]))
             up = [np.round(np.repeat(np.repeat(linear_to_srgb(a), k, 0), k, 1) * 255).astype(np.uint8)
                   for a in (ref, img)]
-            held = "" if int(i) in set(int(t) for t in run.train) else ", held out"
+            held = "" if int(i) in train else ", held out"
             panels = [P.label(up[0], f"photo, view {int(i)}{held}"), P.label(up[1], f"fit, PSNR {out[-1]:.1f} dB")]
             P.write_png(os.path.join(d, f"rgb_{int(i):03d}.png"), P.grid(panels, cols=2))
     return out

@@ -21,10 +21,10 @@ from ..grid import Grid, check_memory
 from ..mesh import read_vertex_colors
 from ..mesh_sdf import is_closed
 from . import outputs
-from .config import ConfigError, FitConfig, RunError, validate
+from .config import ConfigError, FitConfig, RunError, resolved, validate
 from .appearance import ColorField, srgb_to_linear
 from .loop import HISTORY_COLUMNS, Loop
-from .losses import SDFLoss
+from .losses import FreeSpaceLoss, SDFLoss
 from .progress import deferred_interrupts
 from .cameras import Camera
 from .references import (check_views, load_image_folder, load_reference_mesh, render_references,
@@ -59,7 +59,8 @@ class Reconstruction:
     ``shape``, ``loop`` (:class:`~.loop.Loop`: ``opt``, ``params``,
     ``keys``, ``history``, ``start`` are its), ``appearance``
     (:class:`~.appearance.ColorField` with ``color``, else None), ``sdf_loss``
-    (:class:`~.losses.SDFLoss` or None)."""
+    (:class:`~.losses.SDFLoss` or None), ``free_loss``
+    (:class:`~.losses.FreeSpaceLoss` with ``w_free``, else None)."""
 
     def __init__(self, reference: str, out: str, cfg: FitConfig, resume: bool = False):
         try:
@@ -107,7 +108,7 @@ class Reconstruction:
             self.ref_mesh = (v, f)
             self.closed = is_closed(v, f)
             self.cameras = [Camera(T, float(rig["fov"]), cfg.image_size, cfg.image_size) for T in
-                            R.fibonacci_views(cfg.views, float(rig["distance"]), rig.get("up", (0, 1, 0)))]
+                            R.fibonacci_views(resolved(cfg).views, float(rig["distance"]), rig.get("up", (0, 1, 0)))]
             self.splits = ["train"] * len(self.cameras)
             colors = None
             if cfg.color:
@@ -133,6 +134,10 @@ class Reconstruction:
                                     scale=cfg.sdf_scale, seed=cfg.seed)
         if not cfg.depth:
             self.ref_depth = None
+        # the options left at "auto" take their values for a fit with depth or
+        # a masks-only one (an image folder without depth is the latter);
+        # run.json keeps them as given, so the same command resumes
+        self._cfg = cfg = resolved(cfg, depth=self.ref_depth is not None)
         shape = {"type": "flexicubes", "resolution": cfg.res, "init": cfg.init, "training": True}
         try:
             self.scene = mi.load_dict(R.mask_scene_dict(shape, self.cameras, color=cfg.color))
@@ -142,8 +147,13 @@ class Reconstruction:
         self.appearance = ColorField(self.shape.fc.grid) if cfg.color else None
         if self.appearance is not None:
             self.appearance.write(self.shape)
+        self.free_loss = None
+        if cfg.w_free > 0:
+            self.free_loss = FreeSpaceLoss(self.scene, self.train, self.ref_mask, self.ref_depth,
+                                           float(self.shape.fc.grid.cell[0]), seed=cfg.seed)
         self.loop = Loop(self.scene, self.shape, cfg, self.ref_mask, self.ref_depth, self.sdf_loss,
-                         train=self.train, appearance=self.appearance, ref_rgb=self.ref_rgb)
+                         train=self.train, appearance=self.appearance, ref_rgb=self.ref_rgb,
+                         free_loss=self.free_loss)
         if resume and os.path.isfile(self.folder.checkpoint):
             self._load_checkpoint()
         self.folder.write_run_json(self.frame())
@@ -171,9 +181,9 @@ class Reconstruction:
 
     @cfg.setter
     def cfg(self, cfg: FitConfig) -> None:
-        self._cfg = cfg
+        self._cfg = cfg if self.loop is None else resolved(cfg, depth=self.ref_depth is not None)
         if self.loop is not None:
-            self.loop.cfg = cfg
+            self.loop.cfg = self._cfg
 
     opt = property(lambda self: self.loop.opt, doc="the ``mi.ad.Adam`` of the shape's parameters")
     params = property(lambda self: self.loop.params, doc="``mi.traverse(scene)``")
