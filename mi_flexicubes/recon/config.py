@@ -90,10 +90,6 @@ class FitConfig:
     w_weights: float = _opt(0.1, "weight of the mean |raw alpha, beta| (the paper's benchmark: 0.1)", min=0.0)
     w_sdf: float = _opt(0.0, "weight of the SDF loss against a closed reference mesh (the paper's "
                         "benchmark: 2000; 0: off)", min=0.0)
-    w_free: float = _opt(0.0, "weight of the free-space term: the SDF is kept outside where the training views "
-                         "see through (in front of the reference depth, and the whole ray where the mask is "
-                         "empty); for open scans, whose inside the views see through the openings (0: off)",
-                         min=0.0)
     sdf_loss: str = _opt("grid", "what the SDF loss measures: the interpolated grid SDF (grid) or the signed "
                          "distance to the extracted mesh (mesh, as the paper's benchmark code)",
                          kind="choice", choices=SDF_LOSSES)

@@ -29,7 +29,7 @@ from .progress import Progress, poll_interrupt
 
 #: the columns of the loss history (:meth:`Loop.loss_history`, losses.csv,
 #: metrics.json's ``final_losses``)
-HISTORY_COLUMNS = ("iteration", "loss", "mask", "depth", "l_dev", "sign", "sdf", "rgb", "free")
+HISTORY_COLUMNS = ("iteration", "loss", "mask", "depth", "l_dev", "sign", "sdf", "rgb")
 
 #: the optimiser's key of the colour field (:class:`~.appearance.ColorField`)
 COLOR_KEY = "appearance.color"
@@ -44,13 +44,11 @@ class Loop:
     ``train`` (sensor indices; default all: held-out views are never drawn).
     With ``appearance`` (a :class:`~.appearance.ColorField`) and ``ref_rgb``
     (views, H, W, 3: linear RGB on white), the colour is optimised too
-    (Adam key :data:`COLOR_KEY`) against the RGB loss. ``free_loss`` (a
-    :class:`~.losses.FreeSpaceLoss`, or None) is weighted by ``w_free``."""
+    (Adam key :data:`COLOR_KEY`) against the RGB loss."""
 
     def __init__(self, scene, shape, cfg, ref_mask, ref_depth=None, sdf_loss=None, train=None, appearance=None,
-                 ref_rgb=None, free_loss=None):
+                 ref_rgb=None):
         self.scene, self.shape, self.cfg, self.sdf_loss = scene, shape, cfg, sdf_loss
-        self.free_loss = free_loss
         self.appearance = appearance
         self.ref_rgb_t = None if ref_rgb is None else [mi.Float(np.asarray(c, np.float32).ravel()) for c in ref_rgb]
         self.color_integrator = None if appearance is None else mi.load_dict(R.color_integrator())
@@ -131,13 +129,13 @@ class Loop:
             g = np.abs(np.asarray(dr.grad(sdf).numpy()))
             acc = self.image_gradient
             self.image_gradient = g if acc is None or len(acc) != len(g) else acc + g
-        reg, l_dev, l_sign, l_sdf, l_free = self._regularisers(it, sdf, rng)
+        reg, l_dev, l_sign, l_sdf = self._regularisers(it, sdf, rng)
         dr.backward(reg if tracking else image_loss + reg, flags=dr.ADFlag.Default | dr.ADFlag.AllowNoGrad)
         mark("backward")
         self.opt.step()
         mark("step")
         total = l_mask * cfg.w_mask + l_depth * cfg.w_depth + l_rgb * cfg.w_rgb + float(reg[0])
-        self.history.append([it, total, l_mask, l_depth, float(l_dev[0]), float(l_sign[0]), l_sdf, l_rgb, l_free])
+        self.history.append([it, total, l_mask, l_depth, float(l_dev[0]), float(l_sign[0]), l_sdf, l_rgb])
         return total
 
     def write_colors(self) -> None:
@@ -184,9 +182,9 @@ class Loop:
         return loss, l_mask, l_depth, l_rgb
 
     def _regularisers(self, it, sdf, rng):
-        """``(reg, l_dev, l_sign, l_sdf, l_free)``: the weighted sum of the
+        """``(reg, l_dev, l_sign, l_sdf)``: the weighted sum of the
         regularisers (differentiable), its terms L_dev and L_sign (read after
-        the step) and the SDF loss's and free-space term's values."""
+        the step) and the SDF loss's value."""
         cfg = self.cfg
         # per-iteration scalars and sizes enter kernels as opaque values, or
         # every iteration would compile new kernels
@@ -207,12 +205,7 @@ class Loop:
             ls = self.sdf_loss(rng, self.shape, self.scene, s)
             reg = reg + cfg.w_sdf * ls
             l_sdf = float(ls[0])
-        l_free = 0.0
-        if cfg.w_free > 0 and self.free_loss is not None:
-            lf = self.free_loss(rng, cells, s)
-            reg = reg + cfg.w_free * lf
-            l_free = float(lf[0])
-        return reg, l_dev, l_sign, l_sdf, l_free
+        return reg, l_dev, l_sign, l_sdf
 
     def loss_history(self) -> dict:
         """The losses so far: column name (:data:`HISTORY_COLUMNS`) -> (iterations,) array."""

@@ -24,7 +24,7 @@ from . import outputs
 from .config import ConfigError, FitConfig, RunError, resolved, validate
 from .appearance import ColorField, srgb_to_linear
 from .loop import HISTORY_COLUMNS, Loop
-from .losses import FreeSpaceLoss, SDFLoss
+from .losses import SDFLoss
 from .progress import deferred_interrupts
 from .cameras import Camera
 from .references import (check_views, load_image_folder, load_reference_mesh, render_references,
@@ -59,8 +59,7 @@ class Reconstruction:
     ``shape``, ``loop`` (:class:`~.loop.Loop`: ``opt``, ``params``,
     ``keys``, ``history``, ``start`` are its), ``appearance``
     (:class:`~.appearance.ColorField` with ``color``, else None), ``sdf_loss``
-    (:class:`~.losses.SDFLoss` or None), ``free_loss``
-    (:class:`~.losses.FreeSpaceLoss` with ``w_free``, else None)."""
+    (:class:`~.losses.SDFLoss` or None)."""
 
     def __init__(self, reference: str, out: str, cfg: FitConfig, resume: bool = False):
         try:
@@ -147,13 +146,8 @@ class Reconstruction:
         self.appearance = ColorField(self.shape.fc.grid) if cfg.color else None
         if self.appearance is not None:
             self.appearance.write(self.shape)
-        self.free_loss = None
-        if cfg.w_free > 0:
-            self.free_loss = FreeSpaceLoss(self.scene, self.train, self.ref_mask, self.ref_depth,
-                                           float(self.shape.fc.grid.cell[0]), seed=cfg.seed)
         self.loop = Loop(self.scene, self.shape, cfg, self.ref_mask, self.ref_depth, self.sdf_loss,
-                         train=self.train, appearance=self.appearance, ref_rgb=self.ref_rgb,
-                         free_loss=self.free_loss)
+                         train=self.train, appearance=self.appearance, ref_rgb=self.ref_rgb)
         if resume and os.path.isfile(self.folder.checkpoint):
             self._load_checkpoint()
         self.folder.write_run_json(self.frame())

@@ -110,7 +110,7 @@ def run_identity(reference: str, cfg) -> dict:
 
 #: options added after runs were first recorded: a run.json without one of
 #: them ran with its value here (the behaviour before the option existed)
-LATER_OPTIONS = {"color": False, "w_rgb": 1.0, "lr_color": 0.05, "w_free": 0.0}
+LATER_OPTIONS = {"color": False, "w_rgb": 1.0, "lr_color": 0.05}
 
 
 def same_run(old, new) -> bool:
