@@ -81,3 +81,18 @@ def brute_force_sq_distances(V, F, P):
     a, b, c = [mi.Point3f(*V[F[ti, k]].T.astype(np.float32)) for k in range(3)]
     v, w = closest_barycentrics(q, a, b, c)
     return dr.squared_norm(q - (a + (b - a) * v + (c - a) * w)).numpy().reshape(n_p, n_t)
+
+
+def mask_folder(rec, folder):
+    """A cameras.json folder of the reference masks a Reconstruction ``rec``
+    rendered (its references/view_NNN.exr moved into ``folder``, a Path)."""
+    import json
+    import os
+
+    folder.mkdir()
+    views = []
+    for i, T in enumerate(rec.poses):
+        os.replace(os.path.join(rec.out, "references", f"view_{i:03d}.exr"), folder / f"v{i}.exr")
+        views.append({"mask": f"v{i}.exr", "to_world": np.asarray(T).tolist()})
+    (folder / "cameras.json").write_text(json.dumps({"fov": rec.fov, "views": views}))
+    return folder

@@ -132,14 +132,10 @@ def test_final_mesh_is_that_of_the_final_parameters_and_a_finished_run_resumes(t
 
 def test_reconstruction_from_images(tmp_path):
     first = tmp_path / "first"
+    from helpers import mask_folder
+
     rec = Reconstruction(SPOT, str(first), small(iters=1))
-    folder = tmp_path / "images"
-    folder.mkdir()
-    views = []
-    for i, T in enumerate(rec.poses):
-        os.replace(first / "references" / f"view_{i:03d}.exr", folder / f"v{i}.exr")
-        views.append({"mask": f"v{i}.exr", "to_world": np.asarray(T).tolist()})
-    (folder / "cameras.json").write_text(json.dumps({"fov": rec.fov, "views": views}))
+    folder = mask_folder(rec, tmp_path / "images")
     report = fit(str(folder), str(tmp_path / "out"), small(iters=20), progress=False)
     assert "metrics" not in report and report["mask_iou"] > 0.5
 
@@ -654,3 +650,18 @@ def test_checkpoints_rely_on_the_adam_state_layout_they_were_written_for(tmp_pat
     other.state["x"] = other.state["x"][:3]
     with pytest.raises(RuntimeError, match="not laid out as in Dr.Jit 1.5"):
         adam_moments(other, "x")
+
+
+def test_the_library_fit_selects_a_variant_where_none_is_set(tmp_path):
+    """``fit()`` in a fresh interpreter, no variant set: it picks one as the
+    command line does (not a Mitsuba error about an unset variant)."""
+    import subprocess
+    import sys
+
+    code = ("import mitsuba as mi; from mi_flexicubes.fit import FitConfig, fit; "
+            f"r = fit({SPOT!r}, {str(tmp_path / 'out')!r}, FitConfig(res=8, iters=2, views=2, image_size=16, "
+            "spp=1, snapshot_every=0), progress=False); print(mi.variant(), r['iterations'])")
+    env = {k: v for k, v in os.environ.items() if k != "MI_FLEXICUBES_VARIANT"}
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, env=env)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert p.stdout.split()[-2:] == ["llvm_ad_rgb", "2"] or p.stdout.split()[-2] == "cuda_ad_rgb"

@@ -5,14 +5,13 @@ depth; what the user gives is kept, and the same command resumes."""
 
 import argparse
 import json
-import os
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from mi_flexicubes import resources
-from mi_flexicubes.fit import FitConfig, Reconstruction
+from mi_flexicubes.fit import FitConfig, Reconstruction, RunError
 from mi_flexicubes.recon.config import AUTO, add_arguments, from_arguments, resolved, validate
 
 SPOT = resources.demo_mesh()
@@ -63,6 +62,10 @@ def test_masks_only_fit_of_a_mesh_uses_its_defaults_and_resumes(tmp_path):
     assert rep["config"]["views"] == 64 and rep["config"]["batch"] == 8
     again = Reconstruction(SPOT, str(out), small(depth=False, iters=3), resume=True)
     assert again.loop.start == 2 and again.cfg.batch == 8
+    # the value the auto option took, given as a flag, is another run: the
+    # message says the run left it to the default
+    with pytest.raises(RunError, match=r"batch auto \(the flag left out\) there, 8 here"):
+        Reconstruction(SPOT, str(out), small(depth=False, iters=3, batch=8), resume=True)
     # with depth the defaults stay those of the paper's benchmark
     rec = Reconstruction(SPOT, str(tmp_path / "depth"), small())
     assert len(rec.cameras) == 8 and rec.cfg.batch == 4
@@ -71,15 +74,17 @@ def test_masks_only_fit_of_a_mesh_uses_its_defaults_and_resumes(tmp_path):
 @pytest.mark.slow
 def test_image_folder_without_depth_is_fitted_with_the_masks_only_batch(tmp_path):
     first = tmp_path / "first"
-    rec = Reconstruction(SPOT, str(first), small(views=6))
-    folder = tmp_path / "images"
-    folder.mkdir()
-    views = []
-    for i, T in enumerate(rec.poses):
-        os.replace(first / "references" / f"view_{i:03d}.exr", folder / f"v{i}.exr")
-        views.append({"mask": f"v{i}.exr", "to_world": np.asarray(T).tolist()})
-    (folder / "cameras.json").write_text(json.dumps({"fov": rec.fov, "views": views}))
+    from helpers import mask_folder
+
+    first_rec = Reconstruction(SPOT, str(first), small(views=10))
+    folder = mask_folder(first_rec, tmp_path / "images")
     fitted = Reconstruction(str(folder), str(tmp_path / "out"), small())
     assert fitted.ref_depth is None and fitted.cfg.batch == 8
+    # the config records what the folder gave: its views, no depth
+    assert fitted.cfg.views == 10 and fitted.cfg.depth is False
+    # the masks of the fit's own references (channels depth and mask) are their mask channel
+    assert np.allclose(fitted.ref_mask[2], first_rec.ref_mask[2])
     given = Reconstruction(str(folder), str(tmp_path / "given"), small(batch=3))
     assert given.cfg.batch == 3
+    # no more views per iteration than there are to train on
+    assert Reconstruction(str(folder), str(tmp_path / "many"), small(batch=100)).cfg.batch == 10

@@ -68,7 +68,8 @@ class FitConfig:
                            "aspect ratio kept)", min=8, max=4096)
     batch: int = _opt(None, "views rendered per iteration (random subset)", kind="int", min=1,
                       auto="4 with depth, 8 masks only (--no-depth, or an image folder without depth)")
-    seed: int = _opt(0, "seed of every random choice (views, samples); the same seed repeats a run",
+    seed: int = _opt(0, "seed of every random choice (views, samples); the same seed makes the same choices "
+                     "(parallel floating-point sums still make two runs differ in the last digits)",
                      min=0, max=2**32 - 1)
     spp: int = _opt(4, "samples per pixel of the mask renders", min=1)
     spp_grad: int = _opt(1, "samples per pixel of the mask renders' gradient", min=1)

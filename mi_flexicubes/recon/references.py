@@ -83,14 +83,16 @@ class ImageViews:
 
 
 def read_mask(path: str, channel, where: str) -> np.ndarray:
-    """The mask of a frame: channel 'A' (alpha) or the first one, as float32
-    (8- and 16-bit files scaled to [0, 1])."""
+    """The mask of a frame: channel 'A' (alpha) or, with ``channel`` None,
+    the one named ``mask`` (the fit's own references/view_NNN.exr, which also
+    hold ``depth``) or else the first one, as float32 (8- and 16-bit files
+    scaled to [0, 1])."""
     try:
         img = R.read_exr(path)
     except ValueError as e:
         raise RunError(f"reference: {where}: {e}") from None
     if channel is None:
-        return next(iter(img.values())).astype(np.float32)
+        return (img["mask"] if "mask" in img else next(iter(img.values()))).astype(np.float32)
     if channel not in img:
         raise RunError(f"reference: {where}: image {path} has no alpha channel to take the mask from "
                        f"(channels {', '.join(img)}); give each frame a mask_path")

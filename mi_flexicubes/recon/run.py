@@ -13,6 +13,7 @@ iterates (:meth:`.loop.Loop.run`) with snapshots and checkpoints, and
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 
 import mitsuba as mi
 
@@ -20,6 +21,7 @@ from .. import render as R
 from ..grid import Grid, check_memory
 from ..mesh import read_vertex_colors
 from ..mesh_sdf import is_closed
+from ..variant import select_variant
 from . import outputs
 from .config import ConfigError, FitConfig, RunError, resolved, validate
 from .appearance import ColorField, srgb_to_linear
@@ -66,6 +68,8 @@ class Reconstruction:
             cfg = validate(cfg)
         except ConfigError as e:
             raise RunError(str(e)) from e
+        if mi.variant() is None:
+            select_variant()  # as the command line does: CUDA where usable, else LLVM
         self._cfg, self.out, self.reference = cfg, out, reference
         self.loop = None
         if cfg.w_sdf > 0 and os.path.isdir(reference):
@@ -134,9 +138,14 @@ class Reconstruction:
         if not cfg.depth:
             self.ref_depth = None
         # the options left at "auto" take their values for a fit with depth or
-        # a masks-only one (an image folder without depth is the latter);
-        # run.json keeps them as given, so the same command resumes
-        self._cfg = cfg = resolved(cfg, depth=self.ref_depth is not None)
+        # a masks-only one (an image folder without depth is the latter), and
+        # the config records what the fit uses: an image folder's views and
+        # depth, no more views per iteration than there are to train on;
+        # run.json keeps the options as given, so the same command resumes
+        cfg = resolved(cfg, depth=self.ref_depth is not None)
+        if self.ref_mesh is None:
+            cfg = replace(cfg, views=len(self.cameras), depth=self.ref_depth is not None)
+        self._cfg = cfg = replace(cfg, batch=min(cfg.batch, len(self.train)))
         shape = {"type": "flexicubes", "resolution": cfg.res, "init": cfg.init, "training": True}
         try:
             self.scene = mi.load_dict(R.mask_scene_dict(shape, self.cameras, color=cfg.color))

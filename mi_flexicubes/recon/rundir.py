@@ -134,7 +134,11 @@ def run_difference(old, new) -> str:
                 f"there, {new['reference_id']!r} now")
     a, b = {**LATER_OPTIONS, **old["config"]}, new["config"]
     missing = "(not recorded)"  # an option the older version did not have
-    diff = [f"{k} {a.get(k, missing)!r} there, {b.get(k, missing)!r} here"
+
+    def shown(d, k):
+        return "auto (the flag left out)" if d.get(k, missing) is None else repr(d.get(k, missing))
+
+    diff = [f"{k} {shown(a, k)} there, {shown(b, k)} here"
             for k in sorted(set(a) | set(b)) if a.get(k, missing) != b.get(k, missing)]
     return "options differ: " + "; ".join(diff) if diff else "different options"
 
