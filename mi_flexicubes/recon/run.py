@@ -137,15 +137,7 @@ class Reconstruction:
                                     scale=cfg.sdf_scale, seed=cfg.seed)
         if not cfg.depth:
             self.ref_depth = None
-        # the options left at "auto" take their values for a fit with depth or
-        # a masks-only one (an image folder without depth is the latter), and
-        # the config records what the fit uses: an image folder's views and
-        # depth, no more views per iteration than there are to train on;
-        # run.json keeps the options as given, so the same command resumes
-        cfg = resolved(cfg, depth=self.ref_depth is not None)
-        if self.ref_mesh is None:
-            cfg = replace(cfg, views=len(self.cameras), depth=self.ref_depth is not None)
-        self._cfg = cfg = replace(cfg, batch=min(cfg.batch, len(self.train)))
+        self._cfg = cfg = self._as_used(cfg)
         shape = {"type": "flexicubes", "resolution": cfg.res, "init": cfg.init, "training": True}
         try:
             self.scene = mi.load_dict(R.mask_scene_dict(shape, self.cameras, color=cfg.color))
@@ -184,9 +176,20 @@ class Reconstruction:
 
     @cfg.setter
     def cfg(self, cfg: FitConfig) -> None:
-        self._cfg = cfg if self.loop is None else resolved(cfg, depth=self.ref_depth is not None)
+        self._cfg = cfg if self.loop is None else self._as_used(cfg)
         if self.loop is not None:
             self.loop.cfg = self._cfg
+
+    def _as_used(self, cfg: FitConfig) -> FitConfig:
+        """``cfg`` as the loaded references make it: the options left at
+        "auto" at their values with depth or masks only (an image folder
+        without depth is the latter); an image folder's views and depth;
+        no more views per iteration than there are to train on. run.json
+        keeps the options as given, so the same command resumes."""
+        cfg = resolved(cfg, depth=self.ref_depth is not None)
+        if self.ref_mesh is None:
+            cfg = replace(cfg, views=len(self.cameras), depth=self.ref_depth is not None)
+        return replace(cfg, batch=min(cfg.batch, len(self.train)))
 
     opt = property(lambda self: self.loop.opt, doc="the ``mi.ad.Adam`` of the shape's parameters")
     params = property(lambda self: self.loop.params, doc="``mi.traverse(scene)``")
