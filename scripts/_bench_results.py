@@ -776,16 +776,16 @@ def masks_only_options_headline(rows, results=RESULTS) -> str:
     body = [[r["mesh"], r["batch"], _g(r["w_dev"]), fmt(r["cd"], ".3g"), fmt(r["f1"], ".3f"),
              fmt(r["sa_lt_10deg_pct"], ".2f"), f"{_int(r['non_manifold_edges'])} / {_int(r['non_manifold_vertices'])}",
              _int(r["faces"])] for r in pick]
-    means = []
+    # per option set measured on every mesh: the means of CD, F1, SA<10
+    mean = {}
     for o in sorted({opts(r) for r in pick}):
         sel = [r for r in pick if opts(r) == o]
         if len({r["mesh"] for r in sel}) == len(meshes):
-            means.append([f"mean of {len(meshes)}", str(o[0]), f"{o[1]:g}", f"{np.mean([float(r['cd']) for r in sel]):.3g}",
-                          f"{np.mean([float(r['f1']) for r in sel]):.3f}",
-                          f"{np.mean([float(r['sa_lt_10deg_pct']) for r in sel]):.2f}", "-", "-"])
-    full = {o for o in {opts(r) for r in pick} if len({r["mesh"] for r in pick if opts(r) == o}) == len(meshes)}
-    best = min(full, key=lambda o: np.mean([float(r["cd"]) for r in pick if opts(r) == o]), default=None)
-    best_f1 = max(full, key=lambda o: np.mean([float(r["f1"]) for r in pick if opts(r) == o]), default=None)
+            mean[o] = {k: np.mean([float(r[k]) for r in sel]) for k in ("cd", "f1", "sa_lt_10deg_pct")}
+    means = [[f"mean of {len(meshes)}", str(o[0]), f"{o[1]:g}", f"{m['cd']:.3g}", f"{m['f1']:.3f}",
+              f"{m['sa_lt_10deg_pct']:.2f}", "-", "-"] for o, m in mean.items()]
+    best = min(mean, key=lambda o: mean[o]["cd"], default=None)
+    best_f1 = max(mean, key=lambda o: mean[o]["f1"], default=None)
     when = sorted({r["date"] for r in pick})
     return "\n".join([
         title, "",
