@@ -315,7 +315,7 @@ def _empty(n_features):
 def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
                     qef_reg_scale: float = 1e-3, stats: dict | None = None,
                     timings: dict | None = None, keep: dict | None = None,
-                    apex_split: bool = False) -> dict:
+                    apex_split: bool = False, split: str = "gamma") -> dict:
     """Extract the FlexiCubes mesh.
 
     Args:
@@ -336,6 +336,11 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
             its pyramid (to the inside end of its edge) positive where only
             one does; in training the quad's midpoint moves onto that
             diagonal (for tetrahedral output).
+        split: at inference, how each quad's diagonal is chosen: ``"gamma"``
+            (the paper's: the larger product of the cells' gamma, or the
+            QEF scores with ``grad_func``) or ``"angle"`` (the diagonal whose
+            two triangles have the larger smallest angle,
+            :func:`angle_split_scores`). Training ignores it.
 
     Returns:
         dict with ``vertices`` (Point3f), ``faces`` (Vector3u), ``l_dev``
@@ -431,6 +436,8 @@ def extract_surface(grid, inp: dict, *, training: bool = False, grad_func=None,
     (r0, r1, r2, r3), g_main, g_anti = orient_quads(qv, qs, flip, verts, gamma_s, ws, grad_func)
     # On a tie take the diagonal kaolin takes, so both give the same mesh.
     tie_anti = flip ^ (a2 == 1)
+    if split == "angle" and not training:
+        g_main, g_anti = angle_split_scores(verts, (r0, r1, r2, r3))
     if apex_split:
         # For a tetrahedral mesh: the quad's two triangles and the inside end
         # of its edge form the pyramid's tets; where only one diagonal gives
@@ -477,6 +484,31 @@ def orient_quads(qv, qs, flip, verts, gamma_s, weight_scale, grad_func):
         return R4, mi.Float(1), mi.Float(1)
     g = [_activate_gamma(gather_var(mi.Float, gamma_s, sq), weight_scale) for sq in qs]
     return R4, g[0] * g[2], g[1] * g[3]
+
+
+SPLITS = ("gamma", "angle")
+
+
+def angle_split_scores(verts, R4):
+    r"""``(g_main, g_anti)`` for the ``"angle"`` split: each diagonal's score
+    is the smallest angle of its two triangles, as :math:`1 - \max \cos`
+    over their six corners (the angle falls as its cosine rises), so that
+    :func:`triangulate` takes the diagonal with the better worst triangle. A
+    degenerate corner (an edge of length zero) counts as an angle of zero."""
+    P = [dr.gather(mi.Point3f, dr.detach(verts), r) for r in R4]
+
+    def cos(a, b, c):  # cosine of the angle at a in triangle (a, b, c)
+        u, w = b - a, c - a
+        nu, nw = dr.norm(u), dr.norm(w)
+        ok = (nu > 0) & (nw > 0)
+        return dr.select(ok, dr.dot(u, w) / dr.select(ok, nu * nw, 1.0), 1.0)
+
+    def worst(a, b, c):
+        return dr.maximum(dr.maximum(cos(a, b, c), cos(b, c, a)), cos(c, a, b))
+
+    main = dr.maximum(worst(P[0], P[1], P[2]), worst(P[0], P[2], P[3]))
+    anti = dr.maximum(worst(P[0], P[1], P[3]), worst(P[1], P[2], P[3]))
+    return 1.0 - main, 1.0 - anti
 
 
 def qef_split_scores(verts, R4, grad_func):

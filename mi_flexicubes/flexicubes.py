@@ -37,7 +37,7 @@ import mitsuba as mi
 import numpy as np
 
 from . import tables
-from .extract import extract_surface, grid_position, vertex_coords
+from .extract import SPLITS, extract_surface, grid_position, vertex_coords
 from .grid import Grid
 from .inputs import as_flat, extraction_inputs
 from .mesh import FlexiCubesMesh
@@ -166,7 +166,8 @@ class FlexiCubes:
 
     def extract(self, sdf, *, alpha=None, beta=None, gamma=None, deform=None, features=None,
                 training: bool = False, grad_func=None, weight_scale: float = 0.99,
-                qef_reg_scale: float = 1e-3, tetmesh: bool = False, untangle: bool = True):
+                qef_reg_scale: float = 1e-3, tetmesh: bool = False, untangle: bool = True,
+                split: str = "gamma"):
         """Extract the surface ``sdf = 0`` (inside where ``sdf < 0``).
 
         Args:
@@ -192,6 +193,13 @@ class FlexiCubes:
                 :mod:`mi_flexicubes.untangle`; nothing to do, and no cost beyond a
                 check, where none is); ``False`` gives the construction as the
                 paper defines it.
+            split: how inference splits each quad into 2 triangles:
+                ``"gamma"`` (the paper's rule: the diagonal with the larger
+                gamma product, or the QEF scores with ``grad_func``) or
+                ``"angle"`` (the diagonal whose two triangles have the larger
+                smallest angle: fewer thin triangles, the same vertices and
+                quads). Training (4 triangles per quad) and ``tetmesh`` (whose
+                split keeps its tets positive) ignore it.
 
         Returns:
             :class:`FlexiCubesMesh` (or :class:`~mi_flexicubes.tetmesh.FlexiCubesTetMesh`
@@ -206,7 +214,7 @@ class FlexiCubes:
         g = self.grid
         nv, nc = g.n_vertices, g.n_cubes
         vs, cs = g.vertex_shape, g.cube_shape
-        check_options(weight_scale, qef_reg_scale, grad_func, training)
+        check_options(weight_scale, qef_reg_scale, grad_func, training, split)
         if tetmesh and (grad_func is not None or features is not None):
             raise ValueError("tetmesh: tetrahedral output takes neither grad_func nor features")
         inp = extraction_inputs(nv, nc, vs, cs, sdf=sdf, alpha=alpha, beta=beta, gamma=gamma, deform=deform,
@@ -214,7 +222,7 @@ class FlexiCubes:
         if tetmesh:
             return self._tets(inp, training, untangle)
         out = extract_surface(g, inp, training=training, grad_func=grad_func,
-                              qef_reg_scale=float(qef_reg_scale))
+                              qef_reg_scale=float(qef_reg_scale), split=split)
         return result_mesh(out, features is not None)
 
     def extract_tets(self, sdf, *, alpha=None, beta=None, gamma=None, deform=None, training: bool = False,
@@ -266,8 +274,10 @@ def result_mesh(out: dict, with_features: bool) -> FlexiCubesMesh:
                           features=feats, num_dual_vertices=out["n_dual"])
 
 
-def check_options(weight_scale, qef_reg_scale, grad_func, training) -> None:
+def check_options(weight_scale, qef_reg_scale, grad_func, training, split="gamma") -> None:
     """ValueError naming the argument for invalid extraction options."""
+    if split not in SPLITS:
+        raise ValueError(f"split: expected one of {', '.join(map(repr, SPLITS))}, got {split!r}")
     if not isinstance(weight_scale, (int, float)) or not 0.0 < float(weight_scale) < 1.0:
         raise ValueError(f"weight_scale: expected a number in (0, 1), got {weight_scale!r}")
     if not isinstance(qef_reg_scale, (int, float)) or not float(qef_reg_scale) > 0.0:

@@ -74,7 +74,8 @@ import mitsuba as mi
 import numpy as np
 
 from . import tables
-from .extract import Corners, SurfaceCubes, device_tables, dual_vertices, orient_quads, triangulate
+from .extract import (Corners, SurfaceCubes, angle_split_scores, device_tables, dual_vertices, orient_quads,
+                      triangulate)
 from .kernels import per_variant
 from .flexicubes import require_ad_variant
 from .inputs import extraction_inputs
@@ -583,7 +584,8 @@ class Octree:
     # ---- extraction
     def extract(self, sdf, *, alpha=None, beta=None, gamma=None, deform=None, features=None,
                 training: bool = False, grad_func=None, weight_scale: float = 0.99,
-                qef_reg_scale: float = 1e-3, stats: dict | None = None) -> FlexiCubesMesh:
+                qef_reg_scale: float = 1e-3, stats: dict | None = None,
+                split: str = "gamma") -> FlexiCubesMesh:
         """Extract the FlexiCubes surface ``sdf = 0`` over the leaves.
 
         Args:
@@ -600,16 +602,17 @@ class Octree:
             weight_scale: in (0, 1), the range of the weight activations.
             qef_reg_scale: > 0, pull of the QEF towards the centroid.
             stats: if a dict, receives ``surface_leaves``, ``dual_vertices``, ``quads``.
+            split: how inference splits each quad, as in :meth:`FlexiCubes.extract`.
 
         Returns:
             :class:`~mi_flexicubes.mesh.FlexiCubesMesh`.
         """
         from .flexicubes import check_options, result_mesh
 
-        check_options(weight_scale, qef_reg_scale, grad_func, training)
+        check_options(weight_scale, qef_reg_scale, grad_func, training, split)
         inp = extraction_inputs(self.n_vertices, self.n_leaves, None, None, sdf=sdf, alpha=alpha, beta=beta,
                                 gamma=gamma, deform=deform, features=features, weight_scale=weight_scale)
-        out = _extract(self, inp, training, stats, grad_func, float(qef_reg_scale))
+        out = _extract(self, inp, training, stats, grad_func, float(qef_reg_scale), split)
         return result_mesh(out, features is not None)
 
 
@@ -801,7 +804,8 @@ def _empty(n_features=0):
                 features=[mi.Float() for _ in range(n_features)], n_dual=0)
 
 
-def _extract(tree: Octree, inp: dict, training: bool, stats, grad_func=None, qef_reg_scale=1e-3) -> dict:
+def _extract(tree: Octree, inp: dict, training: bool, stats, grad_func=None, qef_reg_scale=1e-3,
+             split="gamma") -> dict:
     T = device_tables()
     U, Float = mi.UInt32, mi.Float
     D = tree._dr
@@ -910,5 +914,7 @@ def _extract(tree: Octree, inp: dict, training: bool, stats, grad_func=None, qef
         qs.append(sq)
     R4, g_main, g_anti = orient_quads(qv, qs, flip, verts, gamma_s, ws, grad_func)
     tie_anti = flip ^ (axis == 1)
+    if split == "angle" and not training:
+        g_main, g_anti = angle_split_scores(verts, R4)
     return triangulate(verts, feats, l_dev, R4, g_main, g_anti, tie_anti, training, n_dual,
                        drop_degenerate=True)

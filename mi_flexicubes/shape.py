@@ -409,11 +409,12 @@ def shape_class():
             self._uniform_tree = None  # cells() of the grid, built when asked
             self.extract()
 
-        def extract(self, training: bool | None = None, sdf=None):
+        def extract(self, training: bool | None = None, sdf=None, split: str = "gamma"):
             """Re-extract the surface from the current parameters and write
             it (from ``sdf`` instead of the shape's own SDF where given;
-            the shape's parameters stay as they are). Returns the detached
-            :class:`~mi_flexicubes.mesh.FlexiCubesMesh`."""
+            the shape's parameters stay as they are; ``split`` as in
+            :meth:`FlexiCubes.extract <mi_flexicubes.FlexiCubes.extract>`).
+            Returns the detached :class:`~mi_flexicubes.mesh.FlexiCubesMesh`."""
             training = self.training if training is None else training
             cells = self.extractor
             params = {k: getattr(self, k) for k in PARAMS}
@@ -427,7 +428,8 @@ def shape_class():
             inputs = {k: private.get(k, dr.detach(v)) for k, v in params.items()}
             with dr.resume_grad(when=bool(attached)):
                 res = cells.extract(inputs["sdf"], alpha=inputs["alpha"], beta=inputs["beta"],
-                                    gamma=inputs["gamma"], deform=inputs["deform"], training=training)
+                                    gamma=inputs["gamma"], deform=inputs["deform"], training=training,
+                                    split=split)
                 flat = self.adapter.padded(res.vertices)
             self.result = _detached_mesh(res)
             self._link = self.armed = None
@@ -471,14 +473,15 @@ def shape_class():
             (for a checkpoint, see :meth:`load_state`)."""
             return self.fc if self.octree is None else self.octree
 
-        def surface_mesh(self, training: bool = False, sdf=None):
+        def surface_mesh(self, training: bool = False, sdf=None, split: str = "gamma"):
             """The surface of the current parameters (from ``sdf`` instead
             of the shape's own SDF where given), detached, without writing
-            it into the Mitsuba mesh: inference split by default."""
+            it into the Mitsuba mesh: inference split by default (``split``
+            as in :meth:`FlexiCubes.extract <mi_flexicubes.FlexiCubes.extract>`)."""
             sdf = self.sdf if sdf is None else sdf
             with dr.suspend_grad():
                 return self.extractor.extract(sdf, alpha=self.alpha, beta=self.beta, gamma=self.gamma,
-                                              deform=self.deform, training=training)
+                                              deform=self.deform, training=training, split=split)
 
         def tet_mesh(self, sdf=None, untangle: bool = True):
             """The tetrahedral mesh of the inside of the current parameters

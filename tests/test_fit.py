@@ -113,14 +113,15 @@ def test_final_mesh_is_that_of_the_final_parameters_and_a_finished_run_resumes(t
     import mi_flexicubes as mf
     from mi_flexicubes.fit import load_reference_mesh
 
-    cfg = small(iters=6, checkpoint_every=3, snapshot_every=0)
+    cfg = small(iters=6, checkpoint_every=3, snapshot_every=0, collapse_slivers=False)
     rep = fit(SPOT, str(tmp_path / "a"), cfg, progress=False)
     p, it = _params(tmp_path / "a")
     assert it == 5
     rv, rf, scale, center = load_reference_mesh(SPOT)
     fc = mf.FlexiCubes(cfg.res)
     m = fc.extract(mi.Float(p["p_sdf"]), alpha=mi.Float(p["p_alpha"]), beta=mi.Float(p["p_beta"]),
-                   gamma=mi.Float(p["p_gamma"]), deform=mi.Float(p["p_deform"]), training=False)
+                   gamma=mi.Float(p["p_gamma"]), deform=mi.Float(p["p_deform"]), training=False,
+                   split=cfg.split)
     v, f = m.numpy()
     tm = trimesh.load(str(tmp_path / "a" / "mesh.ply"), process=False)
     assert len(tm.faces) == len(f)
@@ -557,6 +558,41 @@ def test_drop_bubbles_writes_the_outputs_without_them(tmp_path):
     assert again["bubbles_removed"] == own and again["faces"] == base["faces"] - 12 * own
     with pytest.raises(RunError, match="drop_bubbles"):
         Reconstruction(SPOT, str(tmp_path / "b"), small(refine_at=(2,), drop_bubbles=True))
+
+
+def test_mesh_ply_splits_by_angle_and_collapses_needles_by_default(tmp_path):
+    """mesh.ply takes the "angle" split and collapses needle edges
+    (metrics.json's ``slivers`` says how many, and SA<10 before and after);
+    ``split="gamma"`` with ``collapse_slivers`` off writes the paper's
+    extraction as it is; output options, so the same run."""
+    import mitsuba as mi
+    import trimesh
+
+    import mi_flexicubes as mf
+    from mi_flexicubes.slivers import min_angles
+
+    from helpers import is_closed_manifold
+
+    assert FitConfig().split == "angle" and FitConfig().collapse_slivers
+    cfg = small(iters=20, snapshot_every=0, drop_floaters=False)
+    rec = Reconstruction(SPOT, str(tmp_path / "a"), cfg)
+    rep = rec.run(progress=False)
+    sl = rep["slivers"]
+    assert sl["split"] == "angle" and sl["collapsed_edges"] > 0
+    assert sl["sa_lt_10deg_pct_after"] < sl["sa_lt_10deg_pct_before"]
+    assert sl["sa_lt_10deg_pct_after"] == pytest.approx(rep["metrics"]["sa_lt_10deg_pct"])
+    mesh = trimesh.load(str(tmp_path / "a" / "mesh.ply"), process=False)
+    assert is_closed_manifold(np.asarray(mesh.faces)) and mesh.is_winding_consistent
+    rec.cfg = FitConfig(**{**cfg.__dict__, "split": "gamma", "collapse_slivers": False})
+    raw = rec.finish()
+    assert raw["slivers"] == {"split": "gamma", "collapsed_edges": 0}
+    p = {k: rec.opt[f"object.{k}"] for k in ("sdf", "alpha", "beta", "gamma", "deform")}
+    v, f = mf.FlexiCubes(cfg.res).extract(p["sdf"], alpha=p["alpha"], beta=p["beta"], gamma=p["gamma"],
+                                          deform=p["deform"]).numpy()
+    assert raw["faces"] == len(f)
+    assert rep["faces"] == raw["faces"] - 2 * sl["collapsed_edges"]
+    assert raw["metrics"]["sa_lt_10deg_pct"] == pytest.approx(100 * np.mean(min_angles(v, f) < 10))
+    assert raw["metrics"]["sa_lt_10deg_pct"] > rep["metrics"]["sa_lt_10deg_pct"]
 
 
 def test_floaters_are_removed_by_default_and_reported(tmp_path):

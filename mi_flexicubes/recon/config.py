@@ -32,6 +32,7 @@ import os
 from dataclasses import asdict, dataclass, field, fields, replace
 
 from ..grid import MAX_CUBIC_RESOLUTION
+from ..extract import SPLITS
 
 #: the accepted values of ``FitConfig.depth_loss`` and ``FitConfig.sdf_loss``
 #: (the first is the default)
@@ -40,7 +41,7 @@ SDF_LOSSES = ("grid", "mesh")
 
 #: options that act only on the outputs written at the end, not on the
 #: optimisation: a finished run resumed with other values writes them again
-OUTPUT_OPTIONS = ("tets", "drop_bubbles", "drop_floaters", "min_iou")
+OUTPUT_OPTIONS = ("tets", "drop_bubbles", "drop_floaters", "min_iou", "split", "collapse_slivers")
 
 
 #: the options whose default depends on the depth: (with depth, masks only)
@@ -115,6 +116,14 @@ class FitConfig:
                                flag_help="keep in mesh.ply the connected components that no training view "
                                "supports (removed by default: hidden from every view, or seen mostly where the "
                                "reference masks, and its depth where used, say there is no surface)")
+    split: str = _opt("angle", "how mesh.ply splits each quad into two triangles: angle (the diagonal whose "
+                      "triangles have the larger smallest angle) or gamma (the paper's: the larger product of "
+                      "the cells' gamma weights)", kind="choice", choices=SPLITS)
+    collapse_slivers: bool = _opt(True, "write mesh.ply with the short edges of needle triangles (an angle "
+                                  "under 10 degrees, an edge under a quarter cell) collapsed, where the mesh stays "
+                                  "a closed manifold (mi_flexicubes.slivers)", flag="keep-slivers",
+                                  flag_help="write mesh.ply as extracted, without collapsing the short edges of "
+                                  "needle triangles")
     bbox: tuple = _opt((), "the object's box in the reference's coordinates, xmin ymin zmin xmax ymax zmax, "
                        "mapped into the grid's box [-1, 1]^3 with a margin (default: a mesh's bounding box; for "
                        "an image folder the box its format records, else the masks' visual hull)",

@@ -4,14 +4,18 @@
   and ``mesh.obj`` (the inference split, in the reference's coordinates;
   without bubbles with ``drop_bubbles``; without the components no
   training view supports unless ``drop_floaters`` is off:
-  :func:`remove_floaters`), with ``tets`` ``tets.msh`` (of the field: its
+  :func:`remove_floaters`; quads split by ``split``; the short edges of
+  needle triangles collapsed unless ``collapse_slivers`` is off:
+  :func:`collapse_needles`), with ``tets`` ``tets.msh`` (of the field: its
   floaters stay), ``renders/`` and ``evolution.png``, ``metrics.json``
   (the mesh metrics against a reference mesh, the mask IoU on the training
   views and, where there are any, on the held-out ones; with ``color`` the
   PSNR of the colour renders likewise, ``psnr`` and ``heldout_psnr``,
   ``mesh.ply`` with vertex colours and ``renders/rgb_NNN.png``; ``converged``
   against ``min_iou`` with a ``warning`` below it, ``floaters``: the
-  components, the unsupported ones and those removed, with their faces),
+  components, the unsupported ones and those removed, with their faces;
+  ``slivers``: the split, the edges collapsed and the share of triangles
+  with an angle under 10 degrees before and after),
   ``losses.csv`` and ``losses.png``; returns the report of metrics.json;
 * :func:`write_snapshot`: ``snapshots/mesh_NNNNN.ply`` during the run;
 * :func:`write_views`: ``views.json``, the cameras; :func:`frame`, how the
@@ -64,13 +68,13 @@ def write_views(path, cameras, splits, heldout, grid_frame: dict, images=None) -
                   for i, c in enumerate(cameras)]})
 
 
-def write_snapshot(out, it: int, shape, scale, center) -> str:
-    """The inference mesh of ``shape``'s current parameters, in the
+def write_snapshot(out, it: int, shape, scale, center, split: str = "gamma") -> str:
+    """The inference mesh (quads split by ``split``) of ``shape``'s current parameters, in the
     reference's coordinates, as ``out/snapshots/mesh_NNNNN.ply`` (for
     viewers and the frames of ``evolution.png``); returns its path."""
     import trimesh
 
-    v, f = shape.surface_mesh(training=False).numpy()
+    v, f = shape.surface_mesh(training=False, split=split).numpy()
     d = os.path.join(out, "snapshots")
     os.makedirs(d, exist_ok=True)
     path = os.path.join(d, f"mesh_{it:05d}.ply")
@@ -89,13 +93,14 @@ def final_sdf(shape, drop_bubbles: bool):
     return remove_bubbles(shape.fc.grid, shape.sdf)
 
 
-def set_mesh(shape, scene_params, training: bool, sdf=None, appearance=None):
-    """Extract ``shape`` with the given split (from ``sdf`` where given, else
-    its own) into the scene and rebuild the scene around it (``scene_params``:
+def set_mesh(shape, scene_params, training: bool, sdf=None, appearance=None, split: str = "gamma"):
+    """Extract ``shape`` in training or inference mode (quads split by
+    ``split`` at inference; from ``sdf`` where given, else its own) into
+    the scene and rebuild the scene around it (``scene_params``:
     ``mi.traverse(scene)``), coloured by ``appearance`` where given (a
     :class:`~.appearance.ColorField`); returns the extraction."""
     with dr.suspend_grad():
-        res = shape.extract(training=training, sdf=sdf)
+        res = shape.extract(training=training, sdf=sdf, split=split)
         if appearance is not None:
             appearance.write(shape, dr.detach(appearance.raw))
     shape.commit(scene_params)
@@ -104,12 +109,38 @@ def set_mesh(shape, scene_params, training: bool, sdf=None, appearance=None):
 
 def final_mesh(run):
     """The inference-mode mesh of the run's current parameters (without
-    bubbles with ``drop_bubbles``) in the reference's coordinates:
-    (V, 3), (F, 3). The scene keeps the training mesh."""
-    v, f = set_mesh(run.shape, run.params, training=False, sdf=final_sdf(run.shape, run.cfg.drop_bubbles),
-                    appearance=run.appearance).numpy()
+    bubbles with ``drop_bubbles``; split by ``split``, its needles collapsed
+    with ``collapse_slivers``) in the reference's coordinates: (V, 3), (F, 3).
+    The scene keeps the training mesh."""
+    cfg = run.cfg
+    v, f = set_mesh(run.shape, run.params, training=False, sdf=final_sdf(run.shape, cfg.drop_bubbles),
+                    appearance=run.appearance, split=cfg.split).numpy()
     set_mesh(run.shape, run.params, training=True, appearance=run.appearance)
+    if cfg.collapse_slivers and len(f):
+        v, f, _ = collapse_needles(run, v, f)
     return v / run.scale + run.center, f
+
+
+def cell_size(run) -> float:
+    """The side of the finest cell, in the grid's frame (the grid spans
+    [-1, 1]^3; an octree's smallest leaf once refined)."""
+    tree = run.shape.octree
+    if tree is None:
+        return 2.0 / run.cfg.res
+    return float(np.min(tree.root_cell) / 2.0 ** tree.max_level)
+
+
+def collapse_needles(run, vertices, faces):
+    """``(vertices, faces, report)``: the mesh (grid frame) with the short
+    edges of its needle triangles collapsed (:func:`~mi_flexicubes.slivers.collapse_slivers`
+    with the finest cell of the run's grid), and what that did: the edges
+    collapsed and the share of triangles under 10 degrees before and after."""
+    from ..slivers import SLIVER_ANGLE, collapse_slivers, min_angles
+
+    before = float(100 * np.mean(min_angles(vertices, faces) < SLIVER_ANGLE))
+    v, f, n = collapse_slivers(vertices, faces, cell_size(run))
+    after = float(100 * np.mean(min_angles(v, f) < SLIVER_ANGLE)) if len(f) else 0.0
+    return v, f, dict(collapsed_edges=int(n), sa_lt_10deg_pct_before=before, sa_lt_10deg_pct_after=after)
 
 
 def write_mesh(out, vertices, faces, colors=None) -> None:
@@ -242,7 +273,8 @@ def finish(run) -> dict:
     if run.appearance is not None:
         run.loop.write_colors()  # the final colour field, the optimiser's
     sdf = final_sdf(shape, cfg.drop_bubbles)  # one for every output below
-    v, f = set_mesh(shape, run.params, training=False, sdf=sdf, appearance=run.appearance).numpy()  # also rendered
+    v, f = set_mesh(shape, run.params, training=False, sdf=sdf, appearance=run.appearance,
+                    split=cfg.split).numpy()  # also rendered
     floaters = None
     if len(f):  # found either way; removed unless drop_floaters is off
         v2, f2, floaters = remove_floaters(run, v, f)
@@ -251,6 +283,10 @@ def finish(run) -> dict:
             v, f = v2, f2
         else:
             floaters.update(removed_components=0, removed_faces=0)
+    slivers = dict(split=cfg.split, collapsed_edges=0)
+    if len(f) and cfg.collapse_slivers:
+        v, f, done = collapse_needles(run, v, f)
+        slivers.update(done)
     colors = None if run.appearance is None else run.appearance.vertex_colors(v)
     v = v / run.scale + run.center
     write_mesh(out, v, f, colors)
@@ -278,6 +314,7 @@ def finish(run) -> dict:
     report["mask_iou"] = iou
     if floaters is not None:
         report["floaters"] = floaters
+    report["slivers"] = slivers
     if psnr is not None:
         report["psnr"] = psnr
     if heldout_psnr is not None:

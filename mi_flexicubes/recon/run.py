@@ -259,7 +259,7 @@ class Reconstruction:
     def snapshot(self, it: int) -> None:
         """``snapshots/mesh_NNNNN.ply``: the inference mesh of the current
         parameters in the reference's coordinates (:func:`.outputs.write_snapshot`)."""
-        outputs.write_snapshot(self.out, it, self.shape, self.scale, self.center)
+        outputs.write_snapshot(self.out, it, self.shape, self.scale, self.center, self.cfg.split)
 
     def final_mesh(self):
         """The inference-mode mesh in the reference's coordinates: (V, 3), (F, 3)."""
