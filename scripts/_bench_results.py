@@ -14,6 +14,7 @@ import os
 import numpy as np
 
 from _bench_doc import DOC, write_section
+from _bench_meshes import THIN
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(ROOT, "docs", "results")
@@ -23,12 +24,17 @@ METRICS_DOC = "metrics.md"  # docs/metrics.md, relative to docs/ and docs/result
 PAPER = dict(cd=4.87e-5, f1=0.70, ecd=0.71e-2, ef1=0.43, sa_lt_10deg_pct=1.97)
 
 #: the options of a fit recorded with each measurement (FitConfig fields)
-OPTIONS = ["res", "iters", "views", "batch", "image_size", "depth", "depth_loss", "w_sdf", "sdf_scale", "w_dev"]
+OPTIONS = ["res", "iters", "views", "batch", "image_size", "depth", "depth_loss", "w_sdf", "sdf_scale", "w_dev",
+           "split", "collapse_slivers"]
+
+#: the output options of the rows measured before they were recorded: the
+#: mesh as extracted, by the paper's split
+EXTRACTED = dict(split="gamma", collapse_slivers="False")
 
 #: the options of the headline quality table (docs/benchmarks.md): 64 views,
 #: 8 per iteration, the fit's other defaults
 HEADLINE = dict(res="64", iters="1000", views="64", batch="8", image_size="128", depth="True", depth_loss="norm",
-                w_dev="0.5")
+                w_dev="0.5", **EXTRACTED)
 
 #: the options recorded with a colour measurement
 COLOR_OPTIONS = ["res", "iters", "views", "batch", "image_size", "holdout", "depth", "color"]
@@ -39,7 +45,8 @@ COLUMNS = {
                    "instrumented_total_s"],
     "fit_quality": ["date", "source", "mesh"] + OPTIONS + [
         "cd", "f1", "ecd", "ecd_l1", "ef1", "in_gt_5deg_pct", "sa_lt_10deg_pct", "non_manifold_edges",
-        "non_manifold_vertices", "edge_points_reconstruction", "edge_points_reference", "faces"],
+        "non_manifold_vertices", "edge_points_reconstruction", "edge_points_reference", "faces", "components",
+        "components_reference", "far_pct", "mask_iou"],
     "metric_floor": ["date", "mesh", "edge_points_reference", "cd", "f1", "ecd", "ecd_l1", "ef1",
                      "in_gt_5deg_pct", "sa_lt_10deg_pct", "self_intersecting_edges", "f1_side1", "cd_side18",
                      "f1_side18"],
@@ -701,13 +708,15 @@ def imperfect_headline(rows, results=RESULTS) -> str:
 # -- masks only against masks and depth (scripts/bench_fit_quality.py) --------------
 
 #: the options of the masks-only table besides views, batch and depth
-MASKS_ONLY_FIXED = dict(res="64", iters="1000", image_size="128", depth_loss="norm", w_dev="0.5", w_sdf="0")
+MASKS_ONLY_FIXED = dict(res="64", iters="1000", image_size="128", depth_loss="norm", w_dev="0.5", w_sdf="0",
+                        **EXTRACTED)
 
 #: the (views, batch) of each view count in that table
 MASKS_ONLY_RIGS = {("8", "4"), ("32", "8"), ("64", "8")}
 
 #: the options of the masks-only option comparison besides batch and L_dev
-MASKS_ONLY_OPTIONS_FIXED = dict(res="64", iters="1000", views="64", image_size="128", depth="False", w_sdf="0")
+MASKS_ONLY_OPTIONS_FIXED = dict(res="64", iters="1000", views="64", image_size="128", depth="False", w_sdf="0",
+                                **EXTRACTED)
 
 
 def masks_only_headline(rows, results=RESULTS) -> str:
@@ -716,7 +725,8 @@ def masks_only_headline(rows, results=RESULTS) -> str:
     mesh)."""
     meshes = []
     for r in rows:
-        if r.get("depth") == "False" and all(_same(r[k], v) for k, v in MASKS_ONLY_FIXED.items()):
+        if (r.get("depth") == "False" and r["mesh"] not in THIN
+                and all(_same(r[k], v) for k, v in MASKS_ONLY_FIXED.items())):
             if r["mesh"] not in meshes:
                 meshes.append(r["mesh"])
     pick = [r for r in rows if r["mesh"] in meshes and all(_same(r[k], v) for k, v in MASKS_ONLY_FIXED.items())
@@ -760,7 +770,8 @@ def masks_only_options_headline(rows, results=RESULTS) -> str:
     """Masks-only fits at 64 views with each batch and L_dev weight
     measured, on the meshes measured with more than one: what the
     masks-only defaults (``config.AUTO``) were chosen from."""
-    pick = [r for r in rows if all(_same(r[k], v) for k, v in MASKS_ONLY_OPTIONS_FIXED.items())]
+    pick = [r for r in rows if r["mesh"] not in THIN
+            and all(_same(r[k], v) for k, v in MASKS_ONLY_OPTIONS_FIXED.items())]
     opts = lambda r: (int(r["batch"]), float(r["w_dev"]))  # noqa: E731
     per_mesh = {}
     for r in pick:

@@ -36,8 +36,9 @@ def mesh_names(names=None) -> list[str]:
 def run_name(mesh, cfg) -> str:
     """The folder of ``mesh``'s run with ``cfg`` in ``--runs``: the mesh, the
     SDF weight, the views, then each other recorded option that differs from
-    the fit's default (names as earlier versions of the benchmark gave them)."""
-    from mi_flexicubes.fit import FitConfig
+    the fit's default (names as earlier versions of the benchmark gave them);
+    not the output options: those make the same run, written again."""
+    from mi_flexicubes.fit import OUTPUT_OPTIONS, FitConfig
 
     from _bench_results import OPTIONS
 
@@ -46,7 +47,7 @@ def run_name(mesh, cfg) -> str:
                  w_dev=lambda v: f"-dev{v:g}", depth=lambda v: "-masks-only")
     parts = [f"{mesh}-sdf{int(cfg.w_sdf)}-{cfg.views}v"]
     for k in OPTIONS:
-        if k in ("w_sdf", "views", "iters", "batch") or getattr(cfg, k) == getattr(base, k):
+        if k in ("w_sdf", "views", "iters", "batch") or k in OUTPUT_OPTIONS or getattr(cfg, k) == getattr(base, k):
             continue
         if k == "sdf_scale" and not cfg.w_sdf:
             continue

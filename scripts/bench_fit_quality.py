@@ -124,7 +124,9 @@ def main():
             m = rep["metrics"]
             print(name, cfg.w_sdf, json.dumps(m), flush=True)
             row = dict(date=time.strftime("%Y-%m-%d"), source="rescore" if a.rescore else "fit", mesh=name,
-                       faces=rep["faces"], **options_of(cfg), **{k: m[k] for k in QUALITY_METRICS})
+                       faces=rep["faces"], **options_of(cfg), **{k: m[k] for k in QUALITY_METRICS},
+                       components=m.get("components"), components_reference=m.get("components_reference"),
+                       far_pct=m.get("far_pct"), mask_iou=rep.get("mask_iou"))
             if not cfg.w_sdf:
                 row["sdf_scale"] = ""  # does not act without the SDF loss
             store("fit_quality", [row], ["mesh"] + OPTIONS, a.results)
