@@ -532,7 +532,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the box --grid's samples span (default -1 -1 -1 1 1 1)")
     e.add_argument("--run", default=None, metavar="DIR",
                    help="a fit's output folder: re-extract its checkpoint.npz, mapped to the reference's "
-                        "coordinates (uniform grids only)")
+                        "coordinates (uniform grids only): the FlexiCubes extraction as the paper defines it, "
+                        "the mesh.ply of fit --split gamma --keep-slivers --keep-floaters")
     e.add_argument("--res", type=int, default=64, help="grid resolution: cubes per axis (--shape, --mesh)")
     e.add_argument("--margin", type=int, default=2, help="--mesh: empty cells between the mesh and the box")
     e.add_argument("--qef", action="store_true",

@@ -175,8 +175,18 @@ def options_label(r) -> str:
     """The options of a row, compactly: grid, views (per iteration), image
     size, depth term (or masks only), L_dev weight, iterations (the SDF loss: :func:`sdf_label`)."""
     depth = f"depth `{r['depth_loss']}`" if r.get("depth", "True") != "False" else "masks only (no depth)"
+    out = output_label(r)
     return (f"{r['res']}^3, {r['views']} views ({r['batch']} per it.), {r['image_size']}^2, {depth}, "
-            f"L_dev {_g(r['w_dev'])}, {r['iters']} it.")
+            f"L_dev {_g(r['w_dev'])}, {r['iters']} it." + ("" if out == "as extracted" else f"; mesh.ply: {out}"))
+
+
+def output_label(r) -> str:
+    """How a row's mesh.ply was written: ``as extracted`` (the paper's split,
+    nothing collapsed) or the split and the collapse of needle edges."""
+    split, collapsed = r.get("split") or "gamma", (r.get("collapse_slivers") or "False") == "True"
+    if split == "gamma" and not collapsed:
+        return "as extracted"
+    return f"{split} split" + (", needles collapsed" if collapsed else "")
 
 
 def sdf_label(r) -> str:
@@ -809,6 +819,78 @@ def masks_only_options_headline(rows, results=RESULTS) -> str:
         *_table(["mesh", "batch", "L_dev", "CD", "F1", "SA<10 %", "non-manifold e / v", "faces"], body + means)])
 
 
+# -- thin shapes and thin triangles (scripts/bench_fit_quality.py) -------------------
+
+#: the options of the thin-shape table besides the rig, the images, the SDF loss and L_dev
+THIN_FIXED = dict(res="64", iters="1000", image_size="128", depth_loss="norm")
+
+
+def _thin_options(r):
+    return (int(r["views"]), int(r["batch"]), r.get("depth", "True") == "False", float(r["w_sdf"] or 0),
+            float(r["w_dev"]), output_label(r) != "as extracted")
+
+
+def _components(r) -> str:
+    a, b = r.get("components"), r.get("components_reference")
+    return f"{_int(a)} / {_int(b)}" if a else "-"
+
+
+def thin_headline(rows, results=RESULTS) -> str:
+    """The thin shapes under each option set measured, as extracted and as
+    written (the angle split, needles collapsed), beside the means of the
+    shared meshes at the same options where all were measured."""
+    base = [r for r in rows if all(_same(r[k], v) for k, v in THIN_FIXED.items())]
+    thin = [r for r in base if r["mesh"] in THIN]
+    title = "## Thin shapes and thin triangles"
+    if not thin:
+        return f"{title}\n\nNot measured yet (`scripts/bench_fit_quality.py --meshes {' '.join(THIN)}`)."
+    shared = sorted({r["mesh"] for r in base if r["mesh"] not in THIN})
+    order = {m: i for i, m in enumerate(THIN)}
+    thin.sort(key=lambda r: (_thin_options(r), order[r["mesh"]]))
+
+    def label(r):
+        return [f"{r['views']} ({r['batch']})", "masks only" if r.get("depth") == "False" else "masks + depth",
+                _sdf(r), _g(r["w_dev"]), output_label(r)]
+
+    body = [[r["mesh"]] + label(r) + [fmt(r["cd"], ".3g"), fmt(r["f1"], ".3f"), fmt(r["sa_lt_10deg_pct"], ".2f"),
+                                      _components(r), fmt(r.get("mask_iou"), ".3f"), _int(r["faces"])] for r in thin]
+    means, f1_ratio = [], []
+    for o in sorted({_thin_options(r) for r in thin}):
+        sel_t = [r for r in thin if _thin_options(r) == o]
+        sel_s = [r for r in base if r["mesh"] not in THIN and _thin_options(r) == o]
+        rep = sel_t[0]
+        for name, sel, n in (("thin", sel_t, len(THIN)), ("shared", sel_s, len(shared))):
+            if len({r["mesh"] for r in sel}) == n and n:
+                mean = lambda k: np.mean([float(r[k]) for r in sel])  # noqa: E731
+                means.append([f"mean of {n} {name}"] + label(rep) + [
+                    f"{mean('cd'):.3g}", f"{mean('f1'):.3f}", f"{mean('sa_lt_10deg_pct'):.2f}", "-", "-", "-"])
+        if len({r["mesh"] for r in sel_t}) == len(THIN) and len({r["mesh"] for r in sel_s}) == len(shared) and shared:
+            ft = np.mean([float(r["f1"]) for r in sel_t])
+            fs = np.mean([float(r["f1"]) for r in sel_s])
+            f1_ratio.append(f"{' '.join(label(rep)[:3])}, L_dev {label(rep)[3]}, {label(rep)[4]}: "
+                            f"{100 * (ft / fs - 1):+.1f} %")
+    when = sorted({r["date"] for r in thin})
+    lines = [
+        title, "",
+        "Generated from `docs/results/fit_quality.csv` by `scripts/bench_fit_quality.py --tables` (measured "
+        f"{', '.join(when)}). The thin shapes of `mi_flexicubes.sdf.thin_shapes` (parts 2 cells of the 64^3 grid "
+        "thick, tilted off its axes: a plate, a sword's blade and crossguard, a cube's wire frame, a ring), "
+        "fitted at 64^3, 1000 iterations, 128^2 images; `views (batch)`: the rig and the views per iteration; "
+        "`mesh.ply`: `as extracted` is the FlexiCubes mesh of the paper's inference split (the larger gamma "
+        "product), the fit's default writes it with the `angle` split and its needle edges collapsed "
+        "(`mi_flexicubes.slivers`; `--split gamma --keep-slivers` for the other). `components`: the fit's / "
+        "the reference's; `mask IoU`: on the training views. The means of the shared meshes are at the same "
+        "options, where all were measured. Metrics: [metrics.md](metrics.md).", "",
+        *_table(["mesh", "views (batch)", "images", "SDF loss", "L_dev", "mesh.ply", "CD", "F1", "SA<10 %",
+                 "components", "mask IoU", "faces"], body + means + [
+            ["paper, Table 2, FlexiCubes 64^3", "", "", "yes", "", "", f"{PAPER['cd']:.3g}", f"{PAPER['f1']:.2f}",
+             f"{PAPER['sa_lt_10deg_pct']:.2f}", "-", "-", "-"]])]
+    if f1_ratio:
+        lines += ["", "Mean F1 of the thin shapes against the shared meshes' at the same options: "
+                  + "; ".join(f1_ratio) + "."]
+    return "\n".join(lines)
+
+
 # -- colour (scripts/bench_color.py) --------------------------------------------------
 
 
@@ -858,7 +940,8 @@ def color_headline(rows, results=RESULTS) -> str:
 TABLES = {
     "fit_timing": (None, [("fit-timing", timing_headline)]),
     "fit_quality": (quality_table, [("fit-quality", quality_headline), ("fit-masks-only", masks_only_headline),
-                                    ("fit-masks-only-options", masks_only_options_headline)]),
+                                    ("fit-masks-only-options", masks_only_options_headline),
+                                    ("fit-thin", thin_headline)]),
     "metric_floor": (floor_table, []),
     "edge_seeds": (seeds_table, []),
     "edge_sites": (sites_table, []),

@@ -13,7 +13,7 @@ PKG = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 
 LAYERS = [
     ("foundations", {"tables", "grid", "kernels", "resources", "sdf", "closest_point", "mesh_sdf", "qef", "mesh",
                      "untangle", "variant"}),
-    ("inputs and images", {"inputs", "bubbles", "kaolin_layout", "render", "pictures", "floaters"}),
+    ("inputs and images", {"inputs", "bubbles", "kaolin_layout", "render", "pictures", "floaters", "slivers"}),
     ("extraction", {"extract"}),
     ("tetrahedra", {"tetmesh"}),
     ("grid extractor", {"flexicubes"}),
