@@ -262,7 +262,9 @@ class Reconstruction:
         outputs.write_snapshot(self.out, it, self.shape, self.scale, self.center, self.cfg.split)
 
     def final_mesh(self):
-        """The inference-mode mesh in the reference's coordinates: (V, 3), (F, 3)."""
+        """The inference-mode mesh in the reference's coordinates, split by
+        ``cfg.split`` and its needle edges collapsed with ``cfg.collapse_slivers``
+        (floaters kept): (V, 3), (F, 3)."""
         return outputs.final_mesh(self)
 
     def finish(self) -> dict:
