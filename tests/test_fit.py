@@ -701,3 +701,25 @@ def test_the_library_fit_selects_a_variant_where_none_is_set(tmp_path):
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, env=env)
     assert p.returncode == 0, p.stderr[-2000:]
     assert p.stdout.split()[-2:] == ["llvm_ad_rgb", "2"] or p.stdout.split()[-2] == "cuda_ad_rgb"
+
+
+def test_hull_init_starts_from_the_visual_hull_of_the_training_masks(tmp_path):
+    """``init="hull"``: the first mesh is the masks' visual hull, much
+    closer to the reference than the sphere and around it; the fit runs
+    and resumes from it."""
+    import trimesh
+
+    def start(init, out):
+        rec = Reconstruction(SPOT, str(tmp_path / out), small(init=init, views=8, iters=10))
+        v, f = rec.final_mesh()
+        rv, rf = rec.ref_mesh
+        return rec, mesh_metrics((v - rec.center) * rec.scale, f, rv, rf, n_points=20000), (v, f)
+
+    rec, hull, (v, f) = start("hull", "h")
+    _, sphere, _ = start("sphere", "s")
+    assert hull["cd"] < 0.25 * sphere["cd"]
+    ref = trimesh.load(SPOT, force="mesh", process=False)
+    assert trimesh.Trimesh(v, f, process=False).volume > 0.9 * ref.volume  # a hull: around the object
+    rec.run(progress=False)
+    again = fit(SPOT, str(tmp_path / "h"), small(init="hull", views=8, iters=10), resume=True, progress=False)
+    assert again["iterations"] == 10 and again["faces"] > 0

@@ -98,7 +98,9 @@ class FitConfig:
     sdf_samples: int = _opt(1000, "SDF-loss points per iteration with --sdf-loss mesh", min=2, max=30000)
     sdf_scale: float = _opt(4.0, "with --sdf-loss grid: fit the grid SDF to this multiple of the reference's "
                             "distance", gt=0.0)
-    init: str = _opt("sphere", "initial SDF: sphere, random, or a .npy/.npz SDF file or a mesh file")
+    init: str = _opt("sphere", "initial SDF: sphere, random, hull (the visual hull of the masks: every part "
+                     "they see, thin ones included, is there from the start), or a .npy/.npz SDF file or a mesh "
+                     "file")
     checkpoint_every: int = _opt(100, "iterations between checkpoints (also written at the end)", min=1)
     snapshot_every: int = _opt(50, "iterations between the snapshots of evolution.png (0: none)", min=0)
     depth: bool = _opt(True, "use the depth of the references", flag="no-depth",
@@ -230,8 +232,8 @@ def validate(cfg: FitConfig) -> FitConfig:
                           f"got {list(cfg.refine_at)}")
     if len(set(cfg.refine_at)) != len(cfg.refine_at):
         raise ConfigError("refine_at", f"expected distinct iterations, got {list(cfg.refine_at)}")
-    if cfg.init not in ("sphere", "random") and not os.path.isfile(cfg.init):
-        raise ConfigError("init", f"expected 'sphere', 'random' or an existing .npy/.npz or mesh file, "
+    if cfg.init not in ("sphere", "random", "hull") and not os.path.isfile(cfg.init):
+        raise ConfigError("init", f"expected 'sphere', 'random', 'hull' or an existing .npy/.npz or mesh file, "
                           f"got {cfg.init!r}")
     if cfg.rig and not os.path.isfile(cfg.rig):
         raise ConfigError("rig", f"expected an existing camera rig JSON file, got {cfg.rig!r}")

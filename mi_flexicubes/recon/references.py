@@ -240,6 +240,48 @@ def _hull(cameras, masks, lo, hi, n):
     return p[keep], (hi - lo) / (n - 1)
 
 
+def visual_hull_sdf(cameras, masks, grid) -> np.ndarray:
+    r"""The initial SDF ``init="hull"``: the visual hull of the masks on the
+    grid's vertices, as a signed distance (numpy, one value per vertex, grid
+    order, in the grid's units).
+
+    A vertex is inside when every view that sees it (in front of the camera,
+    within its image) sees it on a mask pixel above 0.5; a view that does
+    not see it does not carve it. The distance is that of the inside and
+    outside vertex sets to each other (a Euclidean distance transform on the
+    lattice), half a cell off so that the surface lies between them:
+
+    .. math::
+        s = h \, (d_{out} - \tfrac12) \text{ outside}, \qquad
+        s = -h \, (d_{in} - \tfrac12) \text{ inside},
+
+    with :math:`h` the cell and :math:`d` in cells. The hull holds every part
+    the masks see, thin ones included; the fit then carves what only depth
+    or more views tell apart. RunError where no vertex is inside."""
+    from scipy.ndimage import distance_transform_edt
+
+    p = grid.vertex_positions_numpy()
+    inside = np.ones(len(p), bool)
+    for c, m in zip(cameras, masks):
+        m = np.asarray(m)
+        uv, z = c.project(p)
+        ix, iy = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
+        seen = (z > 0) & (ix >= 0) & (iy >= 0) & (ix < m.shape[1]) & (iy < m.shape[0])
+        out = np.zeros(len(p), bool)
+        out[seen] = m[iy[seen], ix[seen]] <= 0.5
+        inside &= ~out
+    if not inside.any():
+        raise RunError("init: the masks' visual hull has no grid vertex inside (use init 'sphere')")
+    nx, ny, nz = (r + 1 for r in grid.res)
+    occ = inside.reshape(nz, ny, nx)
+    cell = np.asarray(grid.cell, np.float64)[::-1]  # (z, y, x) spacing
+    d_out = distance_transform_edt(~occ, sampling=cell)
+    d_in = distance_transform_edt(occ, sampling=cell) if not occ.all() else np.full(occ.shape, np.inf)
+    h = float(np.min(grid.cell))
+    sdf = np.where(occ, -(d_in - 0.5 * h), d_out - 0.5 * h)
+    return np.minimum(sdf, 1.0).reshape(-1).astype(np.float32)
+
+
 def visual_hull_box(cameras, masks, where: str, n: int = 40) -> np.ndarray:
     """(2, 3) box around the masks' visual hull: lattice points kept where
     every camera sees them inside its mask, first on an ``n^3`` lattice

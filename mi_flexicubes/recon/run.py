@@ -30,7 +30,7 @@ from .losses import SDFLoss
 from .progress import deferred_interrupts
 from .cameras import Camera
 from .references import (check_views, load_image_folder, load_reference_mesh, render_references,
-                         training_views)
+                         training_views, visual_hull_sdf)
 from .rundir import RunFolder, load_checkpoint, restore_optimizer, run_identity, save_checkpoint
 
 
@@ -138,12 +138,20 @@ class Reconstruction:
         if not cfg.depth:
             self.ref_depth = None
         self._cfg = cfg = self._as_used(cfg)
-        shape = {"type": "flexicubes", "resolution": cfg.res, "init": cfg.init, "training": True}
+        hull = cfg.init == "hull"
+        shape = {"type": "flexicubes", "resolution": cfg.res, "init": "sphere" if hull else cfg.init,
+                 "training": True}
         try:
             self.scene = mi.load_dict(R.mask_scene_dict(shape, self.cameras, color=cfg.color))
         except (ValueError, RuntimeError) as e:
             raise RunError(_plugin_message(e)) from None
         self.shape = self.scene.shapes()[0]
+        if hull:  # before the optimiser takes the parameters
+            sdf = visual_hull_sdf([self.cameras[i] for i in self.train], [self.ref_mask[i] for i in self.train],
+                                  self.shape.fc.grid)
+            params = mi.traverse(self.scene)
+            params["object.sdf"] = mi.Float(sdf)
+            params.update()
         self.appearance = ColorField(self.shape.fc.grid) if cfg.color else None
         if self.appearance is not None:
             self.appearance.write(self.shape)

@@ -1,0 +1,72 @@
+"""init="hull": the visual hull of the masks as the initial SDF."""
+
+import numpy as np
+import pytest
+
+from mi_flexicubes.grid import Grid
+from mi_flexicubes.recon.cameras import Camera
+from mi_flexicubes.recon.config import FitConfig, RunError, validate
+from mi_flexicubes.recon.references import visual_hull_sdf
+
+R = 0.5  # the ball's radius
+
+
+def _camera(origin, target=(0, 0, 0), up=(0, 0, 1)):
+    import mitsuba as mi
+
+    if abs(np.dot(np.asarray(origin, float) / np.linalg.norm(origin), up)) > 0.9:
+        up = (0, 1, 0)
+    m = np.array(mi.ScalarTransform4f().look_at(origin=origin, target=target, up=up).matrix, np.float64)
+    return Camera(m, 40.0, 96, 96)
+
+
+def _ball_mask(cam, n=200_000, seed=0):
+    """The ball's silhouette in ``cam``: pixels hit by projected points of its volume."""
+    rng = np.random.default_rng(seed)
+    p = rng.normal(size=(n, 3))
+    p *= (R * rng.uniform(0, 1, n) ** (1 / 3) / np.linalg.norm(p, axis=1))[:, None]
+    uv, z = cam.project(p)
+    m = np.zeros((cam.height, cam.width), np.float32)
+    ix, iy = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    ok = (z > 0) & (ix >= 0) & (iy >= 0) & (ix < cam.width) & (iy < cam.height)
+    m[iy[ok], ix[ok]] = 1.0
+    return m
+
+
+def _six_views():
+    cams = [_camera(tuple(3.0 * s * np.eye(3)[a])) for a in range(3) for s in (1, -1)]
+    return cams, [_ball_mask(c) for c in cams]
+
+
+def test_the_hull_holds_the_ball_and_is_carved_away_from_it():
+    grid = Grid.create(24)
+    cams, masks = _six_views()
+    s = visual_hull_sdf(cams, masks, grid)
+    p = grid.vertex_positions_numpy()
+    r = np.linalg.norm(p, axis=1)
+    assert s.shape == (grid.n_vertices,) and s.dtype == np.float32
+    assert np.all(s[r < R - 2 * grid.cell[0]] < 0)  # every part the masks see is inside
+    assert np.all(s[r > 1.5 * R] > 0)  # the views carve what lies off the silhouettes
+    assert s[np.argmin(r)] < -0.3  # a signed distance: deep inside at the centre
+    far = np.max(p, axis=1) > 0.95
+    assert np.all(s[far] > 0.3)
+
+
+def test_a_view_that_does_not_see_a_vertex_does_not_carve_it():
+    grid = Grid.create(16)
+    cams, masks = _six_views()
+    s = visual_hull_sdf(cams, masks, grid)
+    away = _camera((0.0, 0.0, 3.0), target=(0.0, 0.0, 6.0))  # looks away from the object
+    s2 = visual_hull_sdf(cams + [away], masks + [np.zeros((96, 96), np.float32)], grid)
+    np.testing.assert_array_equal(s, s2)
+
+
+def test_an_empty_hull_is_a_clear_error_and_the_option_is_checked():
+    grid = Grid.create(16)
+    cams, masks = _six_views()
+    masks[2] = np.zeros_like(masks[2])
+    with pytest.raises(RunError, match="^init: the masks' visual hull has no grid vertex inside"):
+        visual_hull_sdf(cams, masks, grid)
+    validate(FitConfig(init="hull"))
+    with pytest.raises(ValueError, match="'hull'"):
+        validate(FitConfig(init="hul"))
