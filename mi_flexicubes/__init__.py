@@ -17,6 +17,7 @@ from .variant import prepare_llvm_path
 prepare_llvm_path()
 
 from . import render  # noqa: E402,F401  (mask_integrator, mask_scene_dict, render_mask, render_depth)
+from . import sdf, slivers  # noqa: E402,F401  (built-in SDFs; collapse_slivers)
 from .flexicubes import FlexiCubes  # noqa: E402
 from .kaolin_layout import from_kaolin_layout, to_kaolin_layout  # noqa: E402
 from .mesh import FlexiCubesMesh  # noqa: E402

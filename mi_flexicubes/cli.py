@@ -568,7 +568,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "cameras (docs/photogrammetry.md)")
     fp.add_argument("--out", required=True, help="the output folder (new or empty, or this run's to --resume)")
     fp.add_argument("--resume", action="store_true", help="continue the run saved in --out (a finished run: "
-                    "write its outputs again, with --tets and --drop-bubbles as given)")
+                    "write its outputs again with the output options as given: --tets, --drop-bubbles, --keep-floaters, "
+                    "--split, --keep-slivers, --min-iou; the others must be the run's)")
     add_arguments(fp)
 
     rp = sub.add_parser("render", parents=[common], formatter_class=fmt,

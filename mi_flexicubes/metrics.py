@@ -269,7 +269,13 @@ def _edge_scores(pa, na, pb, nb, tau_edge, edge_radius, edge_cos) -> dict:
     na)`` of A and ``(pb, nb)`` of B (see the module docstring)."""
     from scipy.spatial import cKDTree
 
-    ea, eb = edge_points(pa, na, edge_radius, edge_cos), edge_points(pb, nb, edge_radius, edge_cos)
+    eb = edge_points(pb, nb, edge_radius, edge_cos)
+    try:
+        ea = edge_points(pa, na, edge_radius, edge_cos)
+    except ValueError:
+        # A far smaller than B (a fit that kept only a speck): its samples
+        # are packed too densely to find creases, and it has none to score
+        ea = np.zeros(len(pa), bool)
     out = dict(edge_points_reconstruction=int(ea.sum()), edge_points_reference=int(eb.sum()))
     if eb.sum() and ea.sum():
         dea, _ = cKDTree(pb[eb]).query(pa[ea])

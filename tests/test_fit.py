@@ -585,7 +585,9 @@ def test_mesh_ply_splits_by_angle_and_collapses_needles_by_default(tmp_path):
     assert is_closed_manifold(np.asarray(mesh.faces)) and mesh.is_winding_consistent
     rec.cfg = FitConfig(**{**cfg.__dict__, "split": "gamma", "collapse_slivers": False})
     raw = rec.finish()
-    assert raw["slivers"] == {"split": "gamma", "collapsed_edges": 0}
+    assert raw["slivers"]["split"] == "gamma" and raw["slivers"]["collapsed_edges"] == 0
+    assert raw["slivers"]["sa_lt_10deg_pct_before"] == raw["slivers"]["sa_lt_10deg_pct_after"]
+    assert raw["slivers"]["sa_lt_10deg_pct_after"] == pytest.approx(raw["metrics"]["sa_lt_10deg_pct"])
     p = {k: rec.opt[f"object.{k}"] for k in ("sdf", "alpha", "beta", "gamma", "deform")}
     v, f = mf.FlexiCubes(cfg.res).extract(p["sdf"], alpha=p["alpha"], beta=p["beta"], gamma=p["gamma"],
                                           deform=p["deform"]).numpy()

@@ -126,3 +126,19 @@ def test_far_share_is_the_area_away_from_the_reference():
     assert m["far_pct"] == pytest.approx(20.0, abs=1.5)
     # a margin wider than the gap (0.4 at radius 0.8, 0.144 in the unit-diagonal frame) counts nothing
     assert mesh_metrics(both.vertices, both.faces, s.vertices, s.faces, n_points=30000, far=0.2)["far_pct"] == 0.0
+
+
+def test_a_speck_of_a_reconstruction_is_scored_not_refused():
+    """A fit that kept only a speck (a bubble far smaller than the
+    reference): its samples are too dense for the crease search, which has
+    nothing to find; the metrics say how bad it is instead of raising."""
+    import mitsuba as mi
+
+    mi.set_variant("llvm_ad_rgb")
+    ref = trimesh.creation.box(extents=(1, 1, 1))
+    speck = trimesh.creation.icosphere(1, radius=1e-3)
+    m = mesh_metrics(speck.vertices, speck.faces, ref.vertices, ref.faces, n_points=20000)
+    assert m["edge_points_reconstruction"] == 0 and m["ecd"] is None and m["ef1"] == 0.0
+    assert m["f1"] < 0.01 and m["cd"] > 0.01
+    with pytest.raises(ValueError, match="^edge_points: radius"):  # the reference itself still is checked
+        mesh_metrics(ref.vertices, ref.faces, speck.vertices, speck.faces, n_points=20000, normalize=None)

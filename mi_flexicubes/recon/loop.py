@@ -279,7 +279,8 @@ class Loop:
                 kept = checkpoint_file is not None and os.path.isfile(checkpoint_file)
                 raise RunError(f"the surface vanished at iteration {it} (the SDF has no sign change left); "
                                + ("the last checkpoint is kept; " if kept else "")
-                               + "try a smaller learning rate (lr_sdf) or another init") from None
+                               + "try a smaller learning rate (lr_sdf, --lr-sdf) or another init (init 'hull', "
+                                 "--init hull: every part the masks see is there from the start)") from None
             if bar:
                 bar.update(it, loss)
             if snapshot is not None and cfg.snapshot_every and it % cfg.snapshot_every == 0:

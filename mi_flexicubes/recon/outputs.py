@@ -15,7 +15,8 @@
   against ``min_iou`` with a ``warning`` below it, ``floaters``: the
   components, the unsupported ones and those removed, with their faces;
   ``slivers``: the split, the edges collapsed and the share of triangles
-  with an angle under 10 degrees before and after),
+  with an angle under 10 degrees after the split, before and after the
+  collapse),
   ``losses.csv`` and ``losses.png``; returns the report of metrics.json;
 * :func:`write_snapshot`: ``snapshots/mesh_NNNNN.ply`` during the run;
 * :func:`write_views`: ``views.json``, the cameras; :func:`frame`, how the
@@ -287,6 +288,11 @@ def finish(run) -> dict:
     if len(f) and cfg.collapse_slivers:
         v, f, done = collapse_needles(run, v, f)
         slivers.update(done)
+    elif len(f):
+        from ..slivers import SLIVER_ANGLE, min_angles
+
+        sa = float(100 * np.mean(min_angles(v, f) < SLIVER_ANGLE))
+        slivers.update(sa_lt_10deg_pct_before=sa, sa_lt_10deg_pct_after=sa)
     colors = None if run.appearance is None else run.appearance.vertex_colors(v)
     v = v / run.scale + run.center
     write_mesh(out, v, f, colors)
