@@ -25,16 +25,19 @@ PAPER = dict(cd=4.87e-5, f1=0.70, ecd=0.71e-2, ef1=0.43, sa_lt_10deg_pct=1.97)
 
 #: the options of a fit recorded with each measurement (FitConfig fields)
 OPTIONS = ["res", "iters", "views", "batch", "image_size", "depth", "depth_loss", "w_sdf", "sdf_scale", "w_dev",
-           "split", "collapse_slivers"]
+           "init", "split", "collapse_slivers"]
 
 #: the output options of the rows measured before they were recorded: the
 #: mesh as extracted, by the paper's split
 EXTRACTED = dict(split="gamma", collapse_slivers="False")
 
+#: the options of the rows measured before they were recorded
+BEFORE = dict(init="sphere", **EXTRACTED)
+
 #: the options of the headline quality table (docs/benchmarks.md): 64 views,
 #: 8 per iteration, the fit's other defaults
 HEADLINE = dict(res="64", iters="1000", views="64", batch="8", image_size="128", depth="True", depth_loss="norm",
-                w_dev="0.5", **EXTRACTED)
+                w_dev="0.5", **BEFORE)
 
 #: the options recorded with a colour measurement
 COLOR_OPTIONS = ["res", "iters", "views", "batch", "image_size", "holdout", "depth", "color"]
@@ -175,9 +178,10 @@ def options_label(r) -> str:
     """The options of a row, compactly: grid, views (per iteration), image
     size, depth term (or masks only), L_dev weight, iterations (the SDF loss: :func:`sdf_label`)."""
     depth = f"depth `{r['depth_loss']}`" if r.get("depth", "True") != "False" else "masks only (no depth)"
-    out = output_label(r)
+    out, init = output_label(r), r.get("init") or "sphere"
     return (f"{r['res']}^3, {r['views']} views ({r['batch']} per it.), {r['image_size']}^2, {depth}, "
-            f"L_dev {_g(r['w_dev'])}, {r['iters']} it." + ("" if out == "as extracted" else f"; mesh.ply: {out}"))
+            f"L_dev {_g(r['w_dev'])}, {r['iters']} it." + ("" if init == "sphere" else f", init {init}")
+            + ("" if out == "as extracted" else f"; mesh.ply: {out}"))
 
 
 def output_label(r) -> str:
@@ -719,14 +723,14 @@ def imperfect_headline(rows, results=RESULTS) -> str:
 
 #: the options of the masks-only table besides views, batch and depth
 MASKS_ONLY_FIXED = dict(res="64", iters="1000", image_size="128", depth_loss="norm", w_dev="0.5", w_sdf="0",
-                        **EXTRACTED)
+                        **BEFORE)
 
 #: the (views, batch) of each view count in that table
 MASKS_ONLY_RIGS = {("8", "4"), ("32", "8"), ("64", "8")}
 
 #: the options of the masks-only option comparison besides batch and L_dev
 MASKS_ONLY_OPTIONS_FIXED = dict(res="64", iters="1000", views="64", image_size="128", depth="False", w_sdf="0",
-                                **EXTRACTED)
+                                **BEFORE)
 
 
 def masks_only_headline(rows, results=RESULTS) -> str:
@@ -827,7 +831,7 @@ THIN_FIXED = dict(res="64", iters="1000", image_size="128", depth_loss="norm")
 
 def _thin_options(r):
     return (int(r["views"]), int(r["batch"]), r.get("depth", "True") == "False", float(r["w_sdf"] or 0),
-            float(r["w_dev"]), output_label(r) != "as extracted")
+            float(r["w_dev"]), r.get("init") or "sphere", output_label(r) != "as extracted")
 
 
 def _components(r) -> str:
@@ -850,7 +854,7 @@ def thin_headline(rows, results=RESULTS) -> str:
 
     def label(r):
         return [f"{r['views']} ({r['batch']})", "masks only" if r.get("depth") == "False" else "masks + depth",
-                _sdf(r), _g(r["w_dev"]), output_label(r)]
+                _sdf(r), _g(r["w_dev"]), r.get("init") or "sphere", output_label(r)]
 
     body = [[r["mesh"]] + label(r) + [fmt(r["cd"], ".3g"), fmt(r["f1"], ".3f"), fmt(r["sa_lt_10deg_pct"], ".2f"),
                                       _components(r), fmt(r.get("mask_iou"), ".3f"), _int(r["faces"])] for r in thin]
@@ -867,7 +871,8 @@ def thin_headline(rows, results=RESULTS) -> str:
         if len({r["mesh"] for r in sel_t}) == len(THIN) and len({r["mesh"] for r in sel_s}) == len(shared) and shared:
             ft = np.mean([float(r["f1"]) for r in sel_t])
             fs = np.mean([float(r["f1"]) for r in sel_s])
-            f1_ratio.append(f"{' '.join(label(rep)[:3])}, L_dev {label(rep)[3]}, {label(rep)[4]}: "
+            lb = label(rep)
+            f1_ratio.append(f"{lb[0]} {lb[1]}, SDF loss {lb[2]}, L_dev {lb[3]}, init {lb[4]}, {lb[5]}: "
                             f"{100 * (ft / fs - 1):+.1f} %")
     when = sorted({r["date"] for r in thin})
     lines = [
@@ -876,14 +881,15 @@ def thin_headline(rows, results=RESULTS) -> str:
         f"{', '.join(when)}). The thin shapes of `mi_flexicubes.sdf.thin_shapes` (parts 2 cells of the 64^3 grid "
         "thick, tilted off its axes: a plate, a sword's blade and crossguard, a cube's wire frame, a ring), "
         "fitted at 64^3, 1000 iterations, 128^2 images; `views (batch)`: the rig and the views per iteration; "
+        "`init`: the initial SDF (`sphere`, the default, or `hull`, the visual hull of the training masks); "
         "`mesh.ply`: `as extracted` is the FlexiCubes mesh of the paper's inference split (the larger gamma "
         "product), the fit's default writes it with the `angle` split and its needle edges collapsed "
         "(`mi_flexicubes.slivers`; `--split gamma --keep-slivers` for the other). `components`: the fit's / "
         "the reference's; `mask IoU`: on the training views. The means of the shared meshes are at the same "
         "options, where all were measured. Metrics: [metrics.md](metrics.md).", "",
-        *_table(["mesh", "views (batch)", "images", "SDF loss", "L_dev", "mesh.ply", "CD", "F1", "SA<10 %",
+        *_table(["mesh", "views (batch)", "images", "SDF loss", "L_dev", "init", "mesh.ply", "CD", "F1", "SA<10 %",
                  "components", "mask IoU", "faces"], body + means + [
-            ["paper, Table 2, FlexiCubes 64^3", "", "", "yes", "", "", f"{PAPER['cd']:.3g}", f"{PAPER['f1']:.2f}",
+            ["paper, Table 2, FlexiCubes 64^3", "", "", "yes", "", "", "", f"{PAPER['cd']:.3g}", f"{PAPER['f1']:.2f}",
              f"{PAPER['sa_lt_10deg_pct']:.2f}", "-", "-", "-"]])]
     if f1_ratio:
         lines += ["", "Mean F1 of the thin shapes against the shared meshes' at the same options: "
