@@ -86,7 +86,7 @@ def _select_variant(args):
 SHAPE_NAMES = ("sphere", "torus", "cube", "plate", "blade", "wireframe", "ring")
 
 
-def _extract(shape, res, qef, levels=0, tol=0.05):
+def _extract(shape, res, qef, levels=0, tol=0.05, split="gamma"):
     import mitsuba as mi
     import numpy as np
 
@@ -113,7 +113,7 @@ def _extract(shape, res, qef, levels=0, tol=0.05):
         cells = mf.FlexiCubes(res)
         values = f(cells.grid_vertices)
     t = time.perf_counter()
-    mesh = cells.extract(values, grad_func=grad if qef else None)
+    mesh = cells.extract(values, grad_func=grad if qef else None, split=split)
     mesh.numpy()
     return mesh, time.perf_counter() - t
 
@@ -155,7 +155,7 @@ def _extract_mesh(args):
     fc = mf.FlexiCubes(args.res, bbox=bbox)
     grad = mesh_grid.mesh_grad_func(prepared[0], prepared[1]) if args.qef else None
     t = time.perf_counter()
-    mesh = fc.extract(sdf, grad_func=grad)
+    mesh = fc.extract(sdf, grad_func=grad, split=args.split)
     mesh.numpy()
     return mesh, time.perf_counter() - t, info
 
@@ -211,7 +211,7 @@ def _extract_grid(args):
     except ValueError as e:
         raise UsageError(f"--grid: {str(e)}") from None
     t = time.perf_counter()
-    mesh = fc.extract(arr)
+    mesh = fc.extract(arr, split=args.split)
     mesh.numpy()
     return mesh, time.perf_counter() - t, dict(grid=list(arr.shape), bbox=[list(lo), list(hi)])
 
@@ -242,7 +242,7 @@ def _extract_run(args):
     kw = {k: _float32(ck[f"p_{k}"]) for k in ("alpha", "beta", "gamma", "deform") if f"p_{k}" in ck}
     t = time.perf_counter()
     try:
-        mesh = fc.extract(_float32(ck["p_sdf"]), **kw)
+        mesh = fc.extract(_float32(ck["p_sdf"]), split=args.split, **kw)
     except ValueError as e:
         raise UsageError(f"--run: {path}: {e}") from None
     v, f = mesh.numpy()
@@ -307,7 +307,7 @@ def cmd_extract(args):
         what = f"the checkpoint of {args.run}"
     else:
         shape = args.shape or "sphere"
-        mesh, el = _extract(shape, args.res, args.qef, args.levels, args.tol)
+        mesh, el = _extract(shape, args.res, args.qef, args.levels, args.tol, args.split)
         what = f"the {shape}"
     if mesh.is_empty:
         grid = f"a {args.res}^3 grid" if source in ("shape", "mesh") else "its grid"
@@ -533,7 +533,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--run", default=None, metavar="DIR",
                    help="a fit's output folder: re-extract its checkpoint.npz, mapped to the reference's "
                         "coordinates (uniform grids only): the FlexiCubes extraction as the paper defines it, "
-                        "the mesh.ply of fit --split gamma --keep-slivers --keep-floaters")
+                        "the mesh.ply of fit --split gamma --keep-slivers --keep-floaters (--split angle: of "
+                        "fit --keep-slivers --keep-floaters)")
     e.add_argument("--res", type=int, default=64, help="grid resolution: cubes per axis (--shape, --mesh)")
     e.add_argument("--margin", type=int, default=2, help="--mesh: empty cells between the mesh and the box")
     e.add_argument("--qef", action="store_true",
@@ -542,6 +543,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--levels", type=int, default=0,
                    help="refine an adaptive octree this many levels where the grid misses the SDF")
     e.add_argument("--tol", type=float, default=0.05, help="refinement tolerance, a fraction of a cell")
+    e.add_argument("--split", default="gamma", choices=("gamma", "angle"),
+                   help="how each quad is split into two triangles: gamma (the paper's rule: the larger product "
+                        "of the cells' gamma weights, or the QEF's with --qef) or angle (the diagonal whose "
+                        "triangles have the larger smallest angle)")
     e.add_argument("--out", default="out/mesh.ply", help="the PLY file to write")
 
     d = sub.add_parser("shapes", parents=[common], formatter_class=fmt,

@@ -170,3 +170,17 @@ def test_run_refuses_octree_checkpoints(tmp_path, capsys):
              octree_coords=np.zeros((1, 3)), frame_scale=1.0, frame_center=np.zeros(3))
     rc, _, err = _run(["extract", "--run", str(tmp_path)], capsys)
     assert rc == 2 and "octree" in err and err.count("\n") == 1
+
+
+def test_extract_split_option(tmp_path, capsys):
+    from mi_flexicubes.slivers import min_angles
+
+    share = {}
+    for split in ("gamma", "angle"):
+        out = tmp_path / f"{split}.ply"
+        rc, st, err = _run(["extract", "--shape", "ring", "--res", "64", "--split", split, "--out", str(out)], capsys)
+        assert rc == 0, err
+        m = trimesh.load(out, process=False)
+        assert m.is_watertight and m.is_winding_consistent
+        share[split] = np.mean(min_angles(np.asarray(m.vertices), np.asarray(m.faces)) < 10)
+    assert share["angle"] < share["gamma"]
