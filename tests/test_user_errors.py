@@ -107,7 +107,7 @@ def test_a_good_image_folder_fits(images, tmp_path):
 
 
 @pytest.mark.parametrize("argv, expected", [
-    (["--init", "nope"], "--init: expected 'sphere', 'random' or an existing"),
+    (["--init", "nope"], "--init: expected 'sphere', 'random', 'hull' or an existing"),
     (["--seed", "-1"], "--seed: expected an integer in [0,"),
     (["--res", "1"], "--res: expected an integer in [2,"),
     (["--res", "2000"], "--res: expected an integer in [2, 710]"),
