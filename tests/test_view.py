@@ -165,13 +165,26 @@ def _chromium():
 
 
 def _screenshot(browser, html, png, tmp_path):
-    """A screenshot of the page after its scripts ran (one retry: a loaded
-    machine can stall the first start)."""
+    """A screenshot of the page after its scripts drew something: a loaded
+    machine can stall the first start, or leave software WebGL short of its
+    first frame within the virtual time budget (a blank page is taken again,
+    with a longer budget)."""
+    img = None
+    for budget in (4000, 12000, 30000):
+        img = _screenshot_once(browser, html, png, tmp_path, budget)
+        if _object_pixels(img).mean() > 0.01:
+            break
+    return img
+
+
+def _screenshot_once(browser, html, png, tmp_path, budget):
+    if png.exists():
+        png.unlink()
     for attempt in range(2):
-        profile = tmp_path / f"profile-{png.stem}-{attempt}"
+        profile = tmp_path / f"profile-{png.stem}-{budget}-{attempt}"
         cmd = [browser, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                "--disable-component-update", "--disable-sync", "--no-first-run", f"--user-data-dir={profile}",
-               f"--screenshot={png}", "--window-size=800,600", "--virtual-time-budget=4000",
+               f"--screenshot={png}", "--window-size=800,600", f"--virtual-time-budget={budget}",
                f"file://{html}"]
         try:
             subprocess.run(cmd, capture_output=True, timeout=150)
