@@ -344,10 +344,13 @@ def _flagged(message: str) -> str:
 def _run_fit(command, reference, out, cfg, resume):
     """Run a reconstruction; ``(report, 0)``, or ``(None, exit status)`` after
     printing why it stopped."""
-    from .fit import RunError, fit
+    from .fit import DivergedError, RunError, fit
 
     try:
         return fit(reference, out, cfg, resume=resume), 0
+    except DivergedError as e:  # the fit ran and diverged: a failed fit, not bad input
+        print(f"mi-flexicubes {command}: FAILED: {_flagged(str(e))}", file=sys.stderr)
+        return None, EXIT_FAILED
     except RunError as e:
         print(f"mi-flexicubes {command}: {_flagged(str(e))}", file=sys.stderr)
         return None, EXIT_USAGE

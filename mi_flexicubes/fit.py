@@ -79,8 +79,8 @@ folder's guard, ``run.json``, checkpoints), :mod:`~.recon.references`,
 
 from __future__ import annotations
 
-from .recon.config import (DEPTH_LOSSES, OUTPUT_OPTIONS, SDF_LOSSES, ConfigError, FitConfig, RunError,
-                           as_dict, validate)
+from .recon.config import (DEPTH_LOSSES, OUTPUT_OPTIONS, SDF_LOSSES, ConfigError, DivergedError, FitConfig,
+                           RunError, as_dict, validate)
 from .recon.loop import HISTORY_COLUMNS, Loop
 from .recon.losses import SDFLoss, sign_regularizer, trilinear
 from .recon.outputs import EVOLUTION_FRAMES, PICTURE_SIZE
@@ -90,7 +90,8 @@ from .recon.references import (check_views, load_image_folder, load_reference_me
 from .recon.run import Reconstruction, fit
 from .shape import PARAMS, EmptySurfaceError
 
-__all__ = ["Reconstruction", "fit", "FitConfig", "HISTORY_COLUMNS", "RunError", "ConfigError", "DEPTH_LOSSES",
+__all__ = ["Reconstruction", "fit", "FitConfig", "HISTORY_COLUMNS", "RunError", "DivergedError", "ConfigError",
+           "DEPTH_LOSSES",
            "SDF_LOSSES", "OUTPUT_OPTIONS", "as_dict", "validate", "Loop", "SDFLoss", "sign_regularizer",
            "trilinear", "PICTURE_SIZE", "EVOLUTION_FRAMES", "Progress", "deferred_interrupts", "poll_interrupt",
            "check_views", "load_image_folder", "load_reference_mesh", "render_references",

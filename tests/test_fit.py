@@ -387,8 +387,26 @@ def test_vanishing_surface_is_a_clear_error(tmp_path):
 
     rec = Reconstruction(SPOT, str(tmp_path / "v"), small(iters=5))
     rec.opt["object.sdf"] = dr.full(mi.Float, 1.0, dr.width(rec.opt["object.sdf"]))  # as after a wild step
-    with pytest.raises(RunError, match="surface vanished at iteration 0"):
+    from mi_flexicubes.fit import DivergedError
+
+    with pytest.raises(DivergedError, match="surface vanished at iteration 0"):
         rec.run(progress=False)
+    assert issubclass(DivergedError, RunError)
+
+
+def test_cli_a_vanished_surface_is_a_failed_fit_not_bad_input(tmp_path, capsys, monkeypatch):
+    """Exit status 3 (a fit that failed), one line, not 2 (bad usage)."""
+    from mi_flexicubes import cli
+    from mi_flexicubes.fit import DivergedError
+
+    def diverge(*a, **k):
+        raise DivergedError("the surface vanished at iteration 7 (the SDF has no sign change left); try lr_sdf")
+
+    monkeypatch.setattr("mi_flexicubes.fit.fit", diverge)
+    rc = cli.main(["fit", SPOT, "--out", str(tmp_path / "o"), "--res", "16", "--iters", "5"])
+    err = capsys.readouterr().err.strip()
+    assert rc == cli.EXIT_FAILED == 3
+    assert err.startswith("mi-flexicubes fit: FAILED: the surface vanished at iteration 7") and "\n" not in err
 
 
 def test_adaptive_refinement_in_the_loop_and_resume(tmp_path):

@@ -149,6 +149,11 @@ class RunError(ValueError):
     folder in use...): one line, naming what is wrong."""
 
 
+class DivergedError(RunError):
+    """A reconstruction that started and lost its result (the surface
+    vanished): not the input's fault; the last checkpoint is kept."""
+
+
 class ConfigError(RunError):
     """An option out of its bounds; ``option`` is the field's name, the
     message starts with it (the command line names the flag instead)."""

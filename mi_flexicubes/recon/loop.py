@@ -23,7 +23,7 @@ import numpy as np
 
 from .. import render as R
 from ..shape import PARAMS, EmptySurfaceError
-from .config import RunError
+from .config import DivergedError
 from .losses import sign_regularizer
 from .progress import Progress, poll_interrupt
 
@@ -253,7 +253,7 @@ class Loop:
         end and when interrupted between iterations (``checkpoint_file``:
         the file it writes, named in errors), a
         progress bar. KeyboardInterrupt after iteration ``stop_after`` (and
-        at SIGINT, :func:`~.progress.deferred_interrupts`); RunError when
+        at SIGINT, :func:`~.progress.deferred_interrupts`); DivergedError (a RunError) when
         the surface vanishes."""
         cfg = self.cfg
         bar = Progress(cfg.iters, self.start) if progress else None
@@ -277,7 +277,7 @@ class Loop:
                 loss = self.step(it)
             except EmptySurfaceError:
                 kept = checkpoint_file is not None and os.path.isfile(checkpoint_file)
-                raise RunError(f"the surface vanished at iteration {it} (the SDF has no sign change left); "
+                raise DivergedError(f"the surface vanished at iteration {it} (the SDF has no sign change left); "
                                + ("the last checkpoint is kept; " if kept else "")
                                + "try a smaller learning rate (lr_sdf, --lr-sdf) or another init (init 'hull', "
                                  "--init hull: every part the masks see is there from the start)") from None
