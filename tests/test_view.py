@@ -219,30 +219,53 @@ def _edge_pixels(img):
     return int((inner & (grad > 30)).sum())
 
 
-def test_static_page_in_chromium(tmp_path, sphere, run_dir):
-    pytest.importorskip("viser")
-    browser = _chromium()
-    if browser is None:
-        pytest.skip("chromium is not installed (apt-get install chromium): the static page is not rendered")
+def _page_problems(browser, tmp_path, sphere, run_dir, attempt) -> list:
+    """What is wrong in the screenshots of the sphere's pages (shaded and
+    wireframe) and of a run's page: an empty list when they show what they
+    should."""
     pages = {}
     for mode in ("shaded", "wireframe"):
         html = tmp_path / f"sphere_{mode}.html"
         assert main(["view", sphere, "--html", str(html), "--mode", mode]) == 0
         text = html.read_text()
         assert "<script" in text and "src=\"http" not in text and "href=\"http" not in text
-        pages[mode] = _screenshot(browser, html, tmp_path / f"sphere_{mode}.png", tmp_path)
+        pages[mode] = _screenshot(browser, html, tmp_path / f"sphere_{mode}-{attempt}.png", tmp_path)
     shaded, wire = pages["shaded"], pages["wireframe"]
     cover = _object_pixels(shaded).mean()
-    assert 0.05 < cover < 0.8, f"the sphere covers {cover:.1%} of the frame"
+    problems = []
+    if not 0.05 < cover < 0.8:
+        problems.append(f"the sphere covers {cover:.1%} of the frame")
     # the wireframe adds edge pixels (sharp changes of brightness) inside the
     # silhouette, which stays as it was
     edges_shaded, edges_wire = _edge_pixels(shaded), _edge_pixels(wire)
-    assert edges_wire > max(2000, edges_shaded + 1000), (edges_shaded, edges_wire)
-    assert abs(_object_pixels(wire).mean() - cover) < 0.2 * cover
+    if not edges_wire > max(2000, edges_shaded + 1000):
+        problems.append(f"wireframe edge pixels {edges_wire}, shaded {edges_shaded}")
+    if not abs(_object_pixels(wire).mean() - cover) < 0.2 * cover:
+        problems.append("the wireframe's silhouette differs from the shaded one")
     # a run: result, reference beside it and the cameras
     html = tmp_path / "run.html"
     assert main(["view", run_dir, "--html", str(html), "--no-evolution"]) == 0
-    img = _screenshot(browser, html, tmp_path / "run.png", tmp_path)
-    assert _object_pixels(img).mean() > 0.05
+    img = _screenshot(browser, html, tmp_path / f"run-{attempt}.png", tmp_path)
+    if not _object_pixels(img).mean() > 0.05:
+        problems.append("the run page shows no object")
     blue = (img[..., 2] - img[..., 0] > 40) & _object_pixels(img)  # the reference's colour
-    assert blue.mean() > 0.02
+    if not blue.mean() > 0.02:
+        problems.append("the run page shows no reference (its colour)")
+    return problems
+
+
+def test_static_page_in_chromium(tmp_path, sphere, run_dir):
+    """The static pages draw what they should. Software WebGL in headless
+    chromium sometimes takes a screenshot before the page has drawn all of
+    it (a sphere without its wireframe, a run without its reference), on
+    an idle machine too: the screenshots are taken again, up to three
+    times, and every check must hold on one set of them."""
+    pytest.importorskip("viser")
+    browser = _chromium()
+    if browser is None:
+        pytest.skip("chromium is not installed (apt-get install chromium): the static page is not rendered")
+    for attempt in range(3):
+        problems = _page_problems(browser, tmp_path, sphere, run_dir, attempt)
+        if not problems:
+            break
+    assert not problems, "; ".join(problems)
