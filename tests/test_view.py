@@ -164,13 +164,13 @@ def _chromium():
     return None
 
 
-def _screenshot(browser, html, png, tmp_path):
+def _screenshot(browser, html, png, tmp_path, first_budget=4000):
     """A screenshot of the page after its scripts drew something: a loaded
     machine can stall the first start, or leave software WebGL short of its
     first frame within the virtual time budget (a blank page is taken again,
     with a longer budget)."""
     img = None
-    for budget in (4000, 12000, 30000):
+    for budget in (first_budget, 3 * first_budget, 8 * first_budget):
         img = _screenshot_once(browser, html, png, tmp_path, budget)
         if _object_pixels(img).mean() > 0.01:
             break
@@ -229,7 +229,8 @@ def _page_problems(browser, tmp_path, sphere, run_dir, attempt) -> list:
         assert main(["view", sphere, "--html", str(html), "--mode", mode]) == 0
         text = html.read_text()
         assert "<script" in text and "src=\"http" not in text and "href=\"http" not in text
-        pages[mode] = _screenshot(browser, html, tmp_path / f"sphere_{mode}-{attempt}.png", tmp_path)
+        pages[mode] = _screenshot(browser, html, tmp_path / f"sphere_{mode}-{attempt}.png", tmp_path,
+                                  4000 * 3 ** attempt)
     shaded, wire = pages["shaded"], pages["wireframe"]
     cover = _object_pixels(shaded).mean()
     problems = []
@@ -245,7 +246,7 @@ def _page_problems(browser, tmp_path, sphere, run_dir, attempt) -> list:
     # a run: result, reference beside it and the cameras
     html = tmp_path / "run.html"
     assert main(["view", run_dir, "--html", str(html), "--no-evolution"]) == 0
-    img = _screenshot(browser, html, tmp_path / f"run-{attempt}.png", tmp_path)
+    img = _screenshot(browser, html, tmp_path / f"run-{attempt}.png", tmp_path, 4000 * 3 ** attempt)
     if not _object_pixels(img).mean() > 0.05:
         problems.append("the run page shows no object")
     blue = (img[..., 2] - img[..., 0] > 40) & _object_pixels(img)  # the reference's colour
@@ -259,7 +260,8 @@ def test_static_page_in_chromium(tmp_path, sphere, run_dir):
     chromium sometimes takes a screenshot before the page has drawn all of
     it (a sphere without its wireframe, a run without its reference), on
     an idle machine too: the screenshots are taken again, up to three
-    times, and every check must hold on one set of them."""
+    times with a longer virtual time budget each, and every check must hold
+    on one set of them."""
     pytest.importorskip("viser")
     browser = _chromium()
     if browser is None:
