@@ -65,6 +65,12 @@ def min_angles(v, f) -> np.ndarray:
     return out
 
 
+def sliver_share(v, f) -> float:
+    """The share of triangles with an angle under :data:`SLIVER_ANGLE`, in
+    percent (the SA<10 metric); 0 for no triangles."""
+    return float(100 * np.mean(min_angles(v, f) < SLIVER_ANGLE)) if len(f) else 0.0
+
+
 def _one_round(v, f, max_len, angle):
     """One round of collapses; returns ``(v, f, n_collapsed)``."""
     from scipy.sparse import coo_matrix

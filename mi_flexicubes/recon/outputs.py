@@ -136,12 +136,11 @@ def collapse_needles(run, vertices, faces):
     edges of its needle triangles collapsed (:func:`~mi_flexicubes.slivers.collapse_slivers`
     with the finest cell of the run's grid), and what that did: the edges
     collapsed and the share of triangles under 10 degrees before and after."""
-    from ..slivers import SLIVER_ANGLE, collapse_slivers, min_angles
+    from ..slivers import collapse_slivers, sliver_share
 
-    before = float(100 * np.mean(min_angles(vertices, faces) < SLIVER_ANGLE))
+    before = sliver_share(vertices, faces)
     v, f, n = collapse_slivers(vertices, faces, cell_size(run))
-    after = float(100 * np.mean(min_angles(v, f) < SLIVER_ANGLE)) if len(f) else 0.0
-    return v, f, dict(collapsed_edges=int(n), sa_lt_10deg_pct_before=before, sa_lt_10deg_pct_after=after)
+    return v, f, dict(collapsed_edges=int(n), sa_lt_10deg_pct_before=before, sa_lt_10deg_pct_after=sliver_share(v, f))
 
 
 def write_mesh(out, vertices, faces, colors=None) -> None:
@@ -289,9 +288,9 @@ def finish(run) -> dict:
         v, f, done = collapse_needles(run, v, f)
         slivers.update(done)
     elif len(f):
-        from ..slivers import SLIVER_ANGLE, min_angles
+        from ..slivers import sliver_share
 
-        sa = float(100 * np.mean(min_angles(v, f) < SLIVER_ANGLE))
+        sa = sliver_share(v, f)
         slivers.update(sa_lt_10deg_pct_before=sa, sa_lt_10deg_pct_after=sa)
     colors = None if run.appearance is None else run.appearance.vertex_colors(v)
     v = v / run.scale + run.center
