@@ -210,7 +210,7 @@ def test_output_folder_guard(tmp_path):
         Reconstruction(SPOT, str(out), small(iters=2, snapshot_every=0), resume=True)
 
 
-def test_open_mesh_works_for_images_but_not_the_sdf_loss(tmp_path):
+def test_open_mesh_works_for_images_and_the_shell_sdf_loss(tmp_path):
     import trimesh
 
     tm = trimesh.load(SPOT, force="mesh", process=False)
@@ -219,12 +219,22 @@ def test_open_mesh_works_for_images_but_not_the_sdf_loss(tmp_path):
     keep[:200] = False  # punch a hole
     open_mesh = tmp_path / "open.ply"
     trimesh.Trimesh(tm.vertices, tm.faces[keep], process=False).export(open_mesh)
-    with pytest.raises(RunError, match="closed"):
-        Reconstruction(str(open_mesh), str(tmp_path / "a"), small(w_sdf=2000.0))
+    with pytest.raises(RunError, match="^color: .* no vertex colours"):
+        Reconstruction(str(open_mesh), str(tmp_path / "a"), small(color=True))
     # the failed start left nothing behind: the corrected command runs in the same folder
     assert not (tmp_path / "a").exists()
     report = fit(str(open_mesh), str(tmp_path / "a"), small(iters=5), progress=False)
     assert report["faces"] > 0 and report["reference_closed"] is False
+    # the SDF loss of an open reference fits the shell around it: no pool point
+    # lies deeper than the shell's half-thickness, and the closed one has an inside
+    rec = Reconstruction(str(open_mesh), str(tmp_path / "b"), small(iters=5, w_sdf=2000.0))
+    t = rec.sdf_loss.shell
+    assert t == pytest.approx(2.0 / rec.cfg.res)
+    assert rec.sdf_loss.values.min() >= -t - 1e-6 and np.mean(rec.sdf_loss.values < 0) > 0.05
+    closed = Reconstruction(SPOT, str(tmp_path / "d"), small(iters=5, w_sdf=2000.0))
+    assert closed.sdf_loss.shell is None and closed.sdf_loss.values.min() < -2 * t
+    rec.run()
+    assert rec.loop.loss_history()["sdf"][-1] > 0
     # a folder that held the user's own files is never emptied
     (tmp_path / "c").mkdir()
     (tmp_path / "c" / "mine.txt").write_text("keep")

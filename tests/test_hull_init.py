@@ -70,3 +70,50 @@ def test_an_empty_hull_is_a_clear_error_and_the_option_is_checked():
     validate(FitConfig(init="hull"))
     with pytest.raises(ValueError, match="'hull'"):
         validate(FitConfig(init="hul"))
+
+
+def _sphere_views(open_cap: bool, out_dir):
+    """Masks and depth of a sphere of radius R (its cap above z = R/2 cut
+    off where ``open_cap``) from 14 views: the six axes and the eight
+    corners, so that the upper ones look in through the opening."""
+    import trimesh
+
+    from mi_flexicubes.recon.references import render_references
+
+    m = trimesh.creation.icosphere(subdivisions=4, radius=R)
+    if open_cap:
+        m = trimesh.Trimesh(m.vertices, m.faces[m.triangles_center[:, 2] < 0.5 * R], process=False)
+    dirs = [3.0 * s * np.eye(3)[a] for a in range(3) for s in (1, -1)]
+    dirs += [1.8 * np.array([x, y, z]) for x in (1, -1) for y in (1, -1) for z in (1, -1)]
+    cams = [_camera(tuple(d)) for d in dirs]
+    masks, depths = render_references(np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.int32), cams,
+                                      out_dir=str(out_dir), spp=4)
+    return cams, masks, depths
+
+
+def test_depth_carves_the_inside_that_an_opening_shows_and_keeps_a_closed_inside(tmp_path):
+    grid = Grid.create(24)
+    p = grid.vertex_positions_numpy()
+    r = np.linalg.norm(p, axis=1)
+    h = float(grid.cell[0])
+    centre = r < 0.5 * R
+    # closed: depth carves nothing the masks keep inside, deep inside stays inside
+    cams, masks, depths = _sphere_views(open_cap=False, out_dir=tmp_path / 'closed')
+    closed = visual_hull_sdf(cams, masks, grid, depths)
+    assert np.all(closed[centre] < 0)
+    assert np.all(closed[r < R - 2 * h] < 0)
+    # open: the masks alone keep the inside; with depth it is empty, and the
+    # sheet itself is kept (the vertices just within its lower half, which
+    # the masks keep too)
+    cams, masks, depths = _sphere_views(open_cap=True, out_dir=tmp_path / 'open')
+    hull = visual_hull_sdf(cams, masks, grid)
+    assert np.all(hull[centre] < 0)
+    carved = visual_hull_sdf(cams, masks, grid, depths)
+    assert np.all(carved[centre] > 0)
+    inside = carved < 0
+    assert inside.any() and np.all(np.abs(r[inside] - R) < 2.5 * h)
+    lower = (r > R - h) & (r < R) & (p[:, 2] < 0)
+    assert np.mean(hull[lower] < 0) > 0.7 and np.mean(inside[lower]) == np.mean(hull[lower] < 0)
+    # the margin is what keeps the sheet: with none, most of it is carved too
+    thin = visual_hull_sdf(cams, masks, grid, depths, margin=0.0)
+    assert np.mean((thin < 0)[lower]) < np.mean(inside[lower])

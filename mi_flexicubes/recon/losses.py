@@ -22,10 +22,14 @@ import mitsuba as mi
 import numpy as np
 
 from ..closest_point import point_mesh_distance
-from ..mesh_sdf import inside_scene, signed_distance
+from ..mesh_sdf import inside_scene, signed_distance, unsigned_distance
 
 #: points of the pool per grid SDF loss evaluation (``sdf_loss 'grid'``)
 GRID_SAMPLES = 20000
+
+#: the half-thickness of the shell the SDF loss fits around an open
+#: reference, in cells (:class:`SDFLoss` ``shell``)
+SHELL_CELLS = 1.0
 
 
 def sign_regularizer(cells, s):
@@ -60,11 +64,12 @@ def trilinear(fc, sdf, p):
 
 
 class SDFLoss:
-    """The SDF loss: the mean squared difference of a predicted SDF and the
+    r"""The SDF loss: the mean squared difference of a predicted SDF and the
     reference's signed distance at random points of a fixed pool.
 
     Args:
-        vertices, faces: the closed reference mesh, in the grid's frame.
+        vertices, faces: the reference mesh, in the grid's frame: closed,
+            or open with ``shell``.
         mode: ``'grid'``: the cells' SDF interpolated in the cell containing
             each point, divided by ``scale`` (:data:`GRID_SAMPLES` points per
             evaluation); ``'mesh'`` (as the paper's benchmark code): the
@@ -73,6 +78,13 @@ class SDFLoss:
             half of the pool.
         scale: the multiple of the distance the grid SDF is fitted to.
         seed: of the pool.
+        shell: None (a closed reference: its signed distance), or a
+            half-thickness :math:`t` (grid units): an open reference (a scan
+            with holes, a single sheet) has no inside, and the target is the
+            shell of that half-thickness around its surface,
+            :math:`\lvert d \rvert - t`, which a closed fit can hold: the
+            inside its openings show is empty, and the fit's surface lies
+            within :math:`t` of the reference on both sides.
 
     The pool (:attr:`points` (N, 3), :attr:`values` (N,), the reference's
     signed distance there): ``'mesh'``: 30k uniform in [-1, 1]^3, then 30k
@@ -81,7 +93,7 @@ class SDFLoss:
     [-0.999, 0.999]^3."""
 
     def __init__(self, vertices, faces, mode: str = "grid", samples: int = 1000, scale: float = 4.0,
-                 seed: int = 0):
+                 seed: int = 0, shell: float | None = None):
         import trimesh
 
         self.mode, self.samples, self.scale = mode, int(samples), float(scale)
@@ -94,7 +106,11 @@ class SDFLoss:
         box = rng.uniform(-1, 1, (n_box, 3))
         pts = [box, near] if mesh_mode else [near, box]
         self.points = np.clip(np.concatenate(pts), -0.999, 0.999)
-        self.values = signed_distance(vertices, faces, self.points).astype(np.float32)
+        if shell is None:
+            self.values = signed_distance(vertices, faces, self.points).astype(np.float32)
+        else:
+            self.values = (unsigned_distance(vertices, faces, self.points) - float(shell)).astype(np.float32)
+        self.shell = shell
         self._weights = None  # (cells, corners, weights) of the whole pool
 
     def pick(self, rng) -> np.ndarray:

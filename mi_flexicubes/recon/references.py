@@ -240,16 +240,34 @@ def _hull(cameras, masks, lo, hi, n):
     return p[keep], (hi - lo) / (n - 1)
 
 
-def visual_hull_sdf(cameras, masks, grid) -> np.ndarray:
+#: the depth carving of ``init="hull"``: what a vertex must lie in front of
+#: the nearest depth within this many cells of its pixel to be carved (cells)
+CARVE_MARGIN = 1.0
+
+
+def visual_hull_sdf(cameras, masks, grid, depths=None, margin: float = CARVE_MARGIN) -> np.ndarray:
     r"""The initial SDF ``init="hull"``: the visual hull of the masks on the
-    grid's vertices, as a signed distance (numpy, one value per vertex, grid
-    order, in the grid's units).
+    grid's vertices, carved in front of the depth where there is depth, as a
+    signed distance (numpy, one value per vertex, grid order, in the grid's
+    units).
 
     A vertex is inside when every view that sees it (in front of the camera,
-    within its image) sees it on a mask pixel above 0.5; a view that does
-    not see it does not carve it. The distance is that of the inside and
-    outside vertex sets to each other (a Euclidean distance transform on the
-    lattice), half a cell off so that the surface lies between them:
+    within its image) sees it on a mask pixel above 0.5 and, with
+    ``depths`` (per view: (H, W) distances along the pixel rays, 0 off the
+    object; or None), no nearer than the surface its pixel sees:
+
+    .. math::
+        \lVert p - o \rVert \ge \min_{W} d - m \, h,
+
+    the least depth on the object in the window :math:`W` of pixels around
+    the vertex's that spans ``margin`` :math:`m` cells each side at the
+    object's median depth (at least 3x3), less :math:`m` cells: a surface
+    seen at a grazing angle is not carved through. A view that does not see a vertex does not
+    carve it. Depth carves the space the views see through that the masks
+    do not: concavities, and the inside of an open scan seen through its
+    openings, which then starts empty. The distance is that of the inside
+    and outside vertex sets to each other (a Euclidean distance transform
+    on the lattice), half a cell off so that the surface lies between them:
 
     .. math::
         s = h \, (d_{out} - \tfrac12) \text{ outside}, \qquad
@@ -260,15 +278,30 @@ def visual_hull_sdf(cameras, masks, grid) -> np.ndarray:
     or more views tell apart. RunError where no vertex is inside."""
     from scipy.ndimage import distance_transform_edt
 
+    from scipy.ndimage import minimum_filter
+
     p = grid.vertex_positions_numpy()
+    h = float(np.min(grid.cell))
     inside = np.ones(len(p), bool)
-    for c, m in zip(cameras, masks):
+    for k, (c, m) in enumerate(zip(cameras, masks)):
         m = np.asarray(m)
         uv, z = c.project(p)
         ix, iy = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
         seen = (z > 0) & (ix >= 0) & (iy >= 0) & (ix < m.shape[1]) & (iy < m.shape[0])
         out = np.zeros(len(p), bool)
         out[seen] = m[iy[seen], ix[seen]] <= 0.5
+        d = None if depths is None else depths[k]
+        if d is not None:
+            d = np.asarray(d, np.float64).reshape(m.shape)
+            on = d > 0
+            if not on.any():
+                inside &= ~out
+                continue
+            # the window: ``margin`` cells wide at the object's median depth
+            k = int(np.ceil(margin * h * float(c.focal) / float(np.median(d[on])))) if margin > 0 else 0
+            near = minimum_filter(np.where(on, d, np.inf), size=2 * max(k, 1) + 1, mode="nearest")
+            dist = np.linalg.norm(p[seen] - c.center, axis=1)
+            out[seen] |= dist < near[iy[seen], ix[seen]] - margin * h
         inside &= ~out
     if not inside.any():
         raise RunError("init: the masks' visual hull has no grid vertex inside (use init 'sphere')")
@@ -277,7 +310,6 @@ def visual_hull_sdf(cameras, masks, grid) -> np.ndarray:
     cell = np.asarray(grid.cell, np.float64)[::-1]  # (z, y, x) spacing
     d_out = distance_transform_edt(~occ, sampling=cell)
     d_in = distance_transform_edt(occ, sampling=cell) if not occ.all() else np.full(occ.shape, np.inf)
-    h = float(np.min(grid.cell))
     sdf = np.where(occ, -(d_in - 0.5 * h), d_out - 0.5 * h)
     return np.minimum(sdf, 1.0).reshape(-1).astype(np.float32)
 

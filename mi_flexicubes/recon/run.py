@@ -26,7 +26,7 @@ from . import outputs
 from .config import ConfigError, FitConfig, RunError, resolved, validate
 from .appearance import ColorField, srgb_to_linear
 from .loop import HISTORY_COLUMNS, Loop
-from .losses import SDFLoss
+from .losses import SHELL_CELLS, SDFLoss
 from .progress import deferred_interrupts
 from .cameras import Camera
 from .references import (check_views, load_image_folder, load_reference_mesh, render_references,
@@ -130,11 +130,10 @@ class Reconstruction:
         if cfg.w_sdf > 0:
             if self.ref_mesh is None:
                 raise RunError("w_sdf: the SDF loss needs a reference mesh, not images")
-            if not self.closed:
-                raise RunError("w_sdf: the SDF loss needs a closed (watertight) reference mesh; "
-                               f"{reference} is open: use the image losses only (w_sdf 0)")
+            # an open reference: the shell of SHELL_CELLS cells around it (the grid spans [-1, 1])
+            shell = None if self.closed else SHELL_CELLS * 2.0 / cfg.res
             self.sdf_loss = SDFLoss(*self.ref_mesh, mode=cfg.sdf_loss, samples=cfg.sdf_samples,
-                                    scale=cfg.sdf_scale, seed=cfg.seed)
+                                    scale=cfg.sdf_scale, seed=cfg.seed, shell=shell)
         if not cfg.depth:
             self.ref_depth = None
         self._cfg = cfg = self._as_used(cfg)
@@ -147,8 +146,9 @@ class Reconstruction:
             raise RunError(_plugin_message(e)) from None
         self.shape = self.scene.shapes()[0]
         if hull:  # before the optimiser takes the parameters
+            depths = None if self.ref_depth is None else [self.ref_depth[i] for i in self.train]
             sdf = visual_hull_sdf([self.cameras[i] for i in self.train], [self.ref_mask[i] for i in self.train],
-                                  self.shape.fc.grid)
+                                  self.shape.fc.grid, depths)
             params = mi.traverse(self.scene)
             params["object.sdf"] = mi.Float(sdf)
             params.update()
