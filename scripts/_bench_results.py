@@ -14,7 +14,7 @@ import os
 import numpy as np
 
 from _bench_doc import DOC, write_section
-from _bench_meshes import THIN
+from _bench_meshes import OPEN, THIN
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(ROOT, "docs", "results")
@@ -739,7 +739,7 @@ def masks_only_headline(rows, results=RESULTS) -> str:
     mesh)."""
     meshes = []
     for r in rows:
-        if (r.get("depth") == "False" and r["mesh"] not in THIN
+        if (r.get("depth") == "False" and r["mesh"] not in THIN and r["mesh"] not in OPEN
                 and all(_same(r[k], v) for k, v in MASKS_ONLY_FIXED.items())):
             if r["mesh"] not in meshes:
                 meshes.append(r["mesh"])
@@ -784,7 +784,7 @@ def masks_only_options_headline(rows, results=RESULTS) -> str:
     """Masks-only fits at 64 views with each batch and L_dev weight
     measured, on the meshes measured with more than one: what the
     masks-only defaults (``config.AUTO``) were chosen from."""
-    pick = [r for r in rows if r["mesh"] not in THIN
+    pick = [r for r in rows if r["mesh"] not in THIN and r["mesh"] not in OPEN
             and all(_same(r[k], v) for k, v in MASKS_ONLY_OPTIONS_FIXED.items())]
     opts = lambda r: (int(r["batch"]), float(r["w_dev"]))  # noqa: E731
     per_mesh = {}
@@ -843,7 +843,7 @@ def thin_headline(rows, results=RESULTS) -> str:
     """The thin shapes under each option set measured, as extracted and as
     written (the angle split, needles collapsed), beside the means of the
     shared meshes at the same options where all were measured."""
-    base = [r for r in rows if all(_same(r[k], v) for k, v in THIN_FIXED.items())]
+    base = [r for r in rows if all(_same(r[k], v) for k, v in THIN_FIXED.items()) and r["mesh"] not in OPEN]
     thin = [r for r in base if r["mesh"] in THIN]
     title = "## Thin shapes and thin triangles"
     if not thin:
@@ -897,6 +897,39 @@ def thin_headline(rows, results=RESULTS) -> str:
     return "\n".join(lines)
 
 
+# -- open references (scripts/bench_fit_quality.py) -------------------------------------
+
+
+def open_headline(rows, results=RESULTS) -> str:
+    """The open shapes (``_bench_meshes.OPEN``) under each option set
+    measured: how much of the fit lies far from the reference (the inside
+    its openings show, filled), beside CD, F1 and the rest."""
+    sel = [r for r in rows if r["mesh"] in OPEN and all(_same(r[k], v) for k, v in THIN_FIXED.items())]
+    title = "## Open references"
+    if not sel:
+        return f"{title}\n\nNot measured yet (`scripts/bench_fit_quality.py --meshes {' '.join(OPEN)}`)."
+    order = {m: i for i, m in enumerate(OPEN)}
+    sel.sort(key=lambda r: (order[r["mesh"]], _thin_options(r)))
+    body = [[r["mesh"], f"{r['views']} ({r['batch']})", "masks only" if r.get("depth") == "False" else
+             "masks + depth", _g(r["w_dev"]), r.get("init") or "sphere", output_label(r),
+             fmt(r.get("far_pct"), ".1f"), fmt(r["cd"], ".3g"), fmt(r["f1"], ".3f"), fmt(r["sa_lt_10deg_pct"], ".2f"),
+             _components(r), fmt(r.get("mask_iou"), ".3f"), _int(r["faces"])] for r in sel]
+    when = sorted({r["date"] for r in sel})
+    return "\n".join([
+        title, "",
+        "Generated from `docs/results/fit_quality.csv` by `scripts/bench_fit_quality.py --tables` (measured "
+        f"{', '.join(when)}). Open references, as a scan with holes: `open_spot` (Spot with two discs of its "
+        "surface cut away, on its flank and under its belly) and `open_shell` (Spot with everything below its "
+        "belly cut away: the legs gone, the inside seen from below). The fit is closed, so it must close the "
+        "openings somewhere; `far %`: the share of the fit's area more than 0.01 from the reference (a filled "
+        "inside). `init`: `sphere` (the default) or `hull`: the training masks' visual hull carved in front "
+        "of the depth, so that the inside the openings show starts empty. 64^3, 1000 iterations, 128^2 "
+        "images; no SDF loss (it needs a closed reference). Columns as in the thin-shape table; metrics: "
+        "[metrics.md](metrics.md).", "",
+        *_table(["mesh", "views (batch)", "images", "L_dev", "init", "mesh.ply", "far %", "CD", "F1", "SA<10 %",
+                 "components", "mask IoU", "faces"], body)])
+
+
 # -- colour (scripts/bench_color.py) --------------------------------------------------
 
 
@@ -947,7 +980,7 @@ TABLES = {
     "fit_timing": (None, [("fit-timing", timing_headline)]),
     "fit_quality": (quality_table, [("fit-quality", quality_headline), ("fit-masks-only", masks_only_headline),
                                     ("fit-masks-only-options", masks_only_options_headline),
-                                    ("fit-thin", thin_headline)]),
+                                    ("fit-thin", thin_headline), ("fit-open", open_headline)]),
     "metric_floor": (floor_table, []),
     "edge_seeds": (seeds_table, []),
     "edge_sites": (sites_table, []),

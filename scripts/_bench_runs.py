@@ -13,13 +13,13 @@ import sys
 
 import numpy as np
 
-from _bench_meshes import SHARED, THIN, mesh_path
+from _bench_meshes import OPEN, SHARED, THIN, mesh_path
 
 
 def mesh_names(names=None) -> list[str]:
-    """``names``, else every mesh of the shared folder and the thin shapes
-    (``_bench_meshes.THIN``); the bundled Spot and the thin shapes, with a
-    message, where that folder is absent."""
+    """``names``, else every mesh of the shared folder, the thin shapes and
+    the open ones (``_bench_meshes.THIN``, ``OPEN``); the bundled Spot, the
+    thin and the open shapes, with a message, where that folder is absent."""
     if names:
         missing = [n for n in names if n not in THIN and not os.path.isfile(mesh_path(n))]
         if missing:
@@ -27,10 +27,10 @@ def mesh_names(names=None) -> list[str]:
             sys.exit(f"--meshes: expected meshes of {where}, got {', '.join(missing)}")
         return list(names)
     if os.path.isdir(SHARED):
-        return sorted(os.path.splitext(f)[0] for f in os.listdir(SHARED) if f.endswith(".obj")) + list(THIN)
-    print(f"{SHARED} not found (the shared benchmark meshes): measuring the bundled spot.obj and the thin "
-          f"shapes only", flush=True)
-    return ["spot", *THIN]
+        return sorted(os.path.splitext(f)[0] for f in os.listdir(SHARED) if f.endswith(".obj")) + list(THIN) + list(OPEN)
+    print(f"{SHARED} not found (the shared benchmark meshes): measuring the bundled spot.obj, the thin "
+          f"and the open shapes only", flush=True)
+    return ["spot", *THIN, *OPEN]
 
 
 def run_name(mesh, cfg) -> str:
