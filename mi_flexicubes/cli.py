@@ -627,6 +627,10 @@ def main(argv=None):
     except UsageError as e:
         print(f"mi-flexicubes {args.cmd}: {e}", file=sys.stderr)
         return EXIT_USAGE
+    except BrokenPipeError:  # the reader of stdout left (``... | head``): not an error of ours
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
     except RuntimeError as e:
         if "libLLVM" not in str(e):
             raise

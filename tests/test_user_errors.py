@@ -20,6 +20,8 @@ from mi_flexicubes.resources import demo_mesh
 SPOT = demo_mesh()
 SMALL = ["--res", "12", "--iters", "4", "--views", "3", "--image-size", "32", "--batch", "2", "--spp", "2",
          "--snapshot-every", "0"]
+#: SMALL for an image folder, which brings its own views
+FOLDER = [a for i, a in enumerate(SMALL) if "--views" not in SMALL[max(i - 1, 0):i + 1]]
 
 
 def _run(argv, capsys):
@@ -83,7 +85,7 @@ def _opengl(meta):
 ], ids=["fov0", "fov200", "fovnan", "singular", "nanpose", "scaled", "missing-mask", "opengl-axes"])
 def test_bad_image_folders_are_refused_up_front(images, tmp_path, capsys, edit, expected):
     folder = _variant(images, tmp_path, edit)
-    rc, err = _run(["fit", str(folder), "--out", str(tmp_path / "out")] + SMALL, capsys)
+    rc, err = _run(["fit", str(folder), "--out", str(tmp_path / "out")] + FOLDER, capsys)
     assert rc == 2
     line = _one_line(err)
     assert line.startswith("mi-flexicubes fit: reference: ") and expected in line, line
@@ -94,8 +96,24 @@ def test_empty_masks_are_refused(images, tmp_path, capsys):
     folder = _variant(images, tmp_path, lambda m: None)
     os.remove(folder / "m2.exr")
     R.write_exr(str(folder / "m2.exr"), {"Y": np.zeros((32, 32))}, 32)
-    rc, err = _run(["fit", str(folder), "--out", str(tmp_path / "out")] + SMALL, capsys)
+    rc, err = _run(["fit", str(folder), "--out", str(tmp_path / "out")] + FOLDER, capsys)
     assert rc == 2 and "view 2" in _one_line(err) and "the mask is empty" in err
+
+
+def test_views_on_an_image_folder_is_refused(images, tmp_path, capsys):
+    rc, err = _run(["fit", str(images), "--out", str(tmp_path / "out"), "--views", "3"] + FOLDER, capsys)
+    line = _one_line(err)
+    assert rc == 2 and line.startswith("mi-flexicubes fit: --views: ") and "holds 4 views" in line, line
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_closed_pipe_on_stdout_is_not_a_traceback(tmp_path):
+    cmd = [sys.executable, "-m", "mi_flexicubes.cli", "extract", "--shape", "torus", "--res", "8",
+           "--out", str(tmp_path / "t.ply")]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()  # as `| head -c 0` does: the reader leaves before the JSON is printed
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=300) == 0 and "Traceback" not in err and "BrokenPipe" not in err, err
 
 
 @pytest.mark.slow

@@ -100,6 +100,9 @@ class Reconstruction:
         self.ref_rgb = None
         if os.path.isdir(reference):
             views = load_image_folder(reference, cfg.image_size, cfg.bbox or None, cfg.masks, color=cfg.color)
+            if cfg.views is not None and cfg.views != len(views.cameras):
+                raise RunError(f"views: {reference} holds {len(views.cameras)} views; --views chooses how many "
+                               "a reference mesh is rendered from: leave it out for an image folder")
             self.cameras, self.splits = views.cameras, views.splits
             self.ref_rgb = views.images
             self.ref_mask, self.ref_depth = views.masks, views.depths
