@@ -482,8 +482,20 @@ class Octree:
         return sum((dr.gather(mi.Float, channels[ch], v, c == ch) for ch in range(n_features)), mi.Float(0))
 
     def sample(self, fn) -> mi.Float:
-        """``fn`` (callable on an (Nv, 3) numpy array) at the vertices, as mi.Float."""
-        return mi.Float(np.asarray(fn(self.vertices), np.float32).ravel())
+        """``fn`` at the vertices, as mi.Float: a callable on an (Nv, 3) numpy
+        array, or on an ``mi.Point3f`` as the SDFs of :mod:`mi_flexicubes.sdf`
+        (tried when the numpy call fails)."""
+        try:
+            values = fn(self.vertices)
+            return mi.Float(np.asarray(values, np.float32).ravel())
+        except (TypeError, ValueError, RuntimeError, AttributeError) as e:
+            first = e
+        p = self.vertices.astype(np.float32)
+        try:
+            values = fn(mi.Point3f(p[:, 0], p[:, 1], p[:, 2]))
+        except (TypeError, ValueError, RuntimeError):
+            raise first from None
+        return values if isinstance(values, mi.Float) else mi.Float(np.asarray(values, np.float32).ravel())
 
     def transfer(self, old: "Octree", parent, sdf, alpha=None, beta=None, gamma=None, deform=None):
         """Carry fields of ``old`` onto this octree after ``old.refine``.

@@ -227,3 +227,15 @@ def test_features_and_qef_on_the_octree():
     assert c["unmatched_a"] == c["unmatched_b"] == c["faces_only_a"] == c["faces_only_b"] == 0, c
     with pytest.raises(ValueError, match="training"):
         tree.extract(s, grad_func=grad, training=True)
+
+
+def test_sample_takes_numpy_functions_and_the_builtin_sdfs():
+    from mi_flexicubes import sdf as sdfs
+
+    tree, _ = Octree.uniform(6).refine_where(lambda lo, size: lo[:, 0] < -1e-9)
+    ours = tree.sample(sdfs.torus)  # an mi.Point3f function
+    numpy = tree.sample(lambda x: np.sqrt((np.linalg.norm(x[:, :2], axis=1) - 0.5) ** 2 + x[:, 2] ** 2) - 0.2)
+    assert ours.numpy().shape == (tree.n_vertices,)
+    np.testing.assert_allclose(ours.numpy(), numpy.numpy(), atol=1e-5)
+    with pytest.raises(TypeError):
+        tree.sample(lambda x, y: x)  # neither: the numpy call's error
