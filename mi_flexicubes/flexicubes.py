@@ -93,12 +93,13 @@ class FlexiCubes:
     @property
     def grid_vertices(self) -> mi.Point3f:
         """(Nv,) ``mi.Point3f``: undeformed grid vertex positions, x fastest."""
-        if self._grid_vertices is None:
+        # built once per variant: another variant's arrays cannot be mixed in
+        if self._grid_vertices is None or self._grid_vertices[0] != mi.variant():
             idx = dr.arange(mi.UInt32, self.grid.n_vertices)
             p = grid_position(self.grid, None, *vertex_coords(self.grid, idx), idx)
             dr.eval(p)
-            self._grid_vertices = p
-        return self._grid_vertices
+            self._grid_vertices = (mi.variant(), p)
+        return self._grid_vertices[1]
 
     def deformed_vertices(self, deform) -> mi.Point3f:
         """Grid vertex positions moved by ``deform`` (raw, any accepted layout)."""

@@ -404,9 +404,16 @@ class Octree:
             out[h] = True
         return out
 
-    @cached_property
+    @property
     def _dr(self) -> dict:
-        """The topology as Dr.Jit arrays of the current variant."""
+        """The topology as Dr.Jit arrays of the current variant (built once
+        per variant: arrays of another variant's backend cannot be mixed in)."""
+        cache = self.__dict__.setdefault("_dr_by_variant", {})
+        if mi.variant() not in cache:
+            cache[mi.variant()] = self._dr_arrays()
+        return cache[mi.variant()]
+
+    def _dr_arrays(self) -> dict:
         t = self.topology
         U = mi.UInt32
         d = dict(corners=[U(t["leaf_corners"][:, c].astype(np.uint32)) for c in range(8)],

@@ -39,3 +39,28 @@ def test_default_choice_runs():
     r = subprocess.run([sys.executable, "-c", CHECK], env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert r.stdout.startswith("OK [1, 2]"), r.stdout
+
+
+SWITCH = """
+import numpy as np, mitsuba as mi
+import mi_flexicubes as mf
+from mi_flexicubes.octree import Octree
+mf.select_variant('llvm_ad_rgb')
+fc, tree = mf.FlexiCubes(4), Octree.uniform(3)
+a = fc.grid_vertices.numpy()
+va, fa = tree.extract(tree.sample(mf.sdf.sphere)).numpy()
+mi.set_variant('llvm_ad_mono')
+p = fc.grid_vertices
+assert type(p) is mi.Point3f, type(p)
+assert np.array_equal(p.numpy(), a)
+vb, fb = tree.extract(tree.sample(mf.sdf.sphere)).numpy()
+assert np.allclose(va, vb) and np.array_equal(fa, fb)
+print('OK')
+"""
+
+
+def test_cached_arrays_follow_a_variant_change():
+    """FlexiCubes' grid vertices and an Octree's topology arrays are built
+    again in a new variant, not reused from the old one's backend."""
+    r = subprocess.run([sys.executable, "-c", SWITCH], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and r.stdout.strip().endswith("OK"), r.stderr[-2000:]
