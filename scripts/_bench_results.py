@@ -246,14 +246,20 @@ def quality_table(rows) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _quality_source(when) -> str:
+    """The first words of a generated section of fit_quality.csv: where it
+    comes from and the dates of its rows."""
+    return ("Generated from `docs/results/fit_quality.csv` by `scripts/bench_fit_quality.py --tables` "
+            f"(measured {', '.join(when) or '-'}). ")
+
+
 def quality_headline(rows, results=RESULTS) -> str:
     pick = [r for r in rows if all(_same(r[k], v) for k, v in HEADLINE.items())]
     when = sorted({r["date"] for r in pick})
     lines = [
         "## Reconstruction quality at the recommended options",
         "",
-        "Generated from `docs/results/fit_quality.csv` by `scripts/bench_fit_quality.py --tables` "
-        f"(measured {', '.join(when) or '-'}). "
+        _quality_source(when)
         + (options_label(pick[0]) if pick else "") + "; SDF loss off or at the weight given. Metrics: "
         f"[metrics.md]({METRICS_DOC}); every option set: [results/fit_quality.md](results/fit_quality.md).",
         "",
@@ -814,8 +820,7 @@ def masks_only_options_headline(rows, results=RESULTS) -> str:
     when = sorted({r["date"] for r in pick})
     return "\n".join([
         title, "",
-        "Generated from `docs/results/fit_quality.csv` by `scripts/bench_fit_quality.py --tables` (measured "
-        f"{', '.join(when)}). Masks only (no depth), 64 views, 64^3, 1000 iterations, 128^2 images, no SDF loss; "
+        _quality_source(when) + "Masks only (no depth), 64 views, 64^3, 1000 iterations, 128^2 images, no SDF loss; "
         "`batch`: the views rendered per iteration, `L_dev`: its weight. "
         + (f"The highest mean F1: batch {best_f1[0]}, L_dev {best_f1[1]:g}; the lowest mean CD: batch {best[0]}, "
            f"L_dev {best[1]:g} (block's CD is mostly its pockets, which no silhouette sees). " if best else "")
@@ -877,8 +882,7 @@ def thin_headline(rows, results=RESULTS) -> str:
     when = sorted({r["date"] for r in thin})
     lines = [
         title, "",
-        "Generated from `docs/results/fit_quality.csv` by `scripts/bench_fit_quality.py --tables` (measured "
-        f"{', '.join(when)}). The thin shapes of `mi_flexicubes.sdf.thin_shapes` (parts 2 cells of the 64^3 grid "
+        _quality_source(when) + "The thin shapes of `mi_flexicubes.sdf.thin_shapes` (parts 2 cells of the 64^3 grid "
         "thick, tilted off its axes: a plate, a sword's blade and crossguard, a cube's wire frame, a ring), "
         "fitted at 64^3, 1000 iterations, 128^2 images; `views (batch)`: the rig and the views per iteration; "
         "`init`: the initial SDF (`sphere`, the default, or `hull`, the visual hull of the training masks); "
@@ -917,8 +921,7 @@ def open_headline(rows, results=RESULTS) -> str:
     when = sorted({r["date"] for r in sel})
     return "\n".join([
         title, "",
-        "Generated from `docs/results/fit_quality.csv` by `scripts/bench_fit_quality.py --tables` (measured "
-        f"{', '.join(when)}). Open references, as a scan with holes: `open_spot` (Spot with two discs of its "
+        _quality_source(when) + "Open references, as a scan with holes: `open_spot` (Spot with two discs of its "
         "surface cut away, on its flank and under its belly) and `open_shell` (Spot with everything below its "
         "belly cut away: the legs gone, the inside seen from below). The fit is closed, so it must close the "
         "openings somewhere; `far %`: the share of the fit's area more than 0.01 from the reference (a filled "
