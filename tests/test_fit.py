@@ -229,7 +229,7 @@ def test_open_mesh_works_for_images_and_the_shell_sdf_loss(tmp_path):
     # lies deeper than the shell's half-thickness, and the closed one has an inside
     rec = Reconstruction(str(open_mesh), str(tmp_path / "b"), small(iters=5, w_sdf=2000.0))
     t = rec.sdf_loss.shell
-    assert t == pytest.approx(2.0 / rec.cfg.res)
+    assert t == pytest.approx(0.75 * 2.0 / rec.cfg.res)
     assert rec.sdf_loss.values.min() >= -t - 1e-6 and np.mean(rec.sdf_loss.values < 0) > 0.05
     closed = Reconstruction(SPOT, str(tmp_path / "d"), small(iters=5, w_sdf=2000.0))
     assert closed.sdf_loss.shell is None and closed.sdf_loss.values.min() < -2 * t

@@ -91,7 +91,7 @@ class FitConfig:
     w_sign_end: float = _opt(0.01, "weight of the sign regulariser after the first quarter", min=0.0)
     w_weights: float = _opt(0.1, "weight of the mean |raw alpha, beta| (the paper's benchmark: 0.1)", min=0.0)
     w_sdf: float = _opt(0.0, "weight of the SDF loss against the reference mesh (an open one: the "
-                        "shell of one cell's half-thickness around it; the paper's benchmark: 2000; 0: off)", min=0.0)
+                        "shell of 3/4 of a cell's half-thickness around it; the paper's benchmark: 2000; 0: off)", min=0.0)
     sdf_loss: str = _opt("grid", "what the SDF loss measures: the interpolated grid SDF (grid) or the signed "
                          "distance to the extracted mesh (mesh, as the paper's benchmark code)",
                          kind="choice", choices=SDF_LOSSES)

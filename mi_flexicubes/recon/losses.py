@@ -29,7 +29,7 @@ GRID_SAMPLES = 20000
 
 #: the half-thickness of the shell the SDF loss fits around an open
 #: reference, in cells (:class:`SDFLoss` ``shell``)
-SHELL_CELLS = 1.0
+SHELL_CELLS = 0.75
 
 
 def sign_regularizer(cells, s):
