@@ -458,6 +458,9 @@ def cmd_fit(args):
         summary.update({k: report["metrics"][k] for k in ("cd", "f1", "ecd", "ef1", "sa_lt_10deg_pct",
                                                            "non_manifold_edges", "non_manifold_vertices",
                                                            "components")})
+        if report.get("reference_closed") is False:  # an open reference: how much of the fit lies off it
+            summary["reference_closed"] = False
+            summary["far_pct"] = report["metrics"]["far_pct"]
     if "bubbles_removed" in report:
         summary["bubbles_removed"] = report["bubbles_removed"]
     if report.get("floaters"):
@@ -631,6 +634,9 @@ def main(argv=None):
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 0
+    except OSError as e:  # a full disk, a folder that cannot be written
+        print(f"mi-flexicubes {args.cmd}: {e}", file=sys.stderr)
+        return 1
     except RuntimeError as e:
         if "libLLVM" not in str(e):
             raise

@@ -293,3 +293,31 @@ def test_sigint_between_iterations_keeps_the_iterations_done(tmp_path):
     assert r.returncode == 0, r.stderr
     h = np.loadtxt(out / "losses.csv", delimiter=",", skiprows=1)
     assert len(h) == 400 and np.array_equal(h[:, 0], np.arange(400))
+
+
+def test_a_full_disk_on_stdout_is_one_line(tmp_path):
+    if not os.path.exists("/dev/full"):
+        pytest.skip("no /dev/full here")
+    cmd = [sys.executable, "-m", "mi_flexicubes.cli", "extract", "--shape", "torus", "--res", "8",
+           "--out", str(tmp_path / "t.ply")]
+    with open("/dev/full", "w") as full:
+        r = subprocess.run(cmd, stdout=full, stderr=subprocess.PIPE, text=True, timeout=300)
+    line = _one_line(r.stderr)
+    assert r.returncode == 1 and line.startswith("mi-flexicubes extract: ") and "No space left" in line, line
+
+
+def test_the_summary_of_an_open_reference_says_so(tmp_path, capsys):
+    import trimesh
+
+    tm = trimesh.load(SPOT, force="mesh", process=True)
+    keep = np.ones(len(tm.faces), bool)
+    keep[:200] = False  # a hole
+    path = tmp_path / "open.ply"
+    trimesh.Trimesh(tm.vertices, tm.faces[keep], process=False).export(path)
+    assert main(["fit", str(path), "--out", str(tmp_path / "o")] + SMALL) in (0, 3)
+    out = capsys.readouterr().out
+    summary = json.loads(out[out.index("{"):out.index("}") + 1])
+    assert summary["reference_closed"] is False and summary["far_pct"] >= 0
+    assert main(["fit", SPOT, "--out", str(tmp_path / "c")] + SMALL) in (0, 3)
+    out = capsys.readouterr().out
+    assert "far_pct" not in json.loads(out[out.index("{"):out.index("}") + 1])

@@ -91,7 +91,7 @@ class FitConfig:
     w_sign_end: float = _opt(0.01, "weight of the sign regulariser after the first quarter", min=0.0)
     w_weights: float = _opt(0.1, "weight of the mean |raw alpha, beta| (the paper's benchmark: 0.1)", min=0.0)
     w_sdf: float = _opt(0.0, "weight of the SDF loss against the reference mesh (an open one: the "
-                        "shell of 3/4 of a cell's half-thickness around it; the paper's benchmark: 2000; 0: off)", min=0.0)
+                        "shell around it, 3/4 of a cell each side; the paper's benchmark: 2000; 0: off)", min=0.0)
     sdf_loss: str = _opt("grid", "what the SDF loss measures: the interpolated grid SDF (grid) or the signed "
                          "distance to the extracted mesh (mesh, as the paper's benchmark code)",
                          kind="choice", choices=SDF_LOSSES)
@@ -100,7 +100,7 @@ class FitConfig:
                             "distance", gt=0.0)
     init: str = _opt("sphere", "initial SDF: sphere, random, hull (the visual hull of the masks, carved in "
                      "front of the depth where the fit has depth: every part they see, thin ones included, is "
-                     "there from the start, and the inside an open scan's openings show starts empty), or a .npy/.npz SDF file or a mesh "
+                     "there from the start, and the space they see through, such as an open scan's inside, carved), or a .npy/.npz SDF file or a mesh "
                      "file")
     checkpoint_every: int = _opt(100, "iterations between checkpoints (also written at the end)", min=1)
     snapshot_every: int = _opt(50, "iterations between the snapshots of evolution.png (0: none)", min=0)

@@ -265,7 +265,8 @@ def visual_hull_sdf(cameras, masks, grid, depths=None, margin: float = CARVE_MAR
     seen at a grazing angle is not carved through. A view that does not see a vertex does not
     carve it. Depth carves the space the views see through that the masks
     do not: concavities, and the inside of an open scan seen through its
-    openings, which then starts empty. The distance is that of the inside
+    openings, along the rays that pass more than the window from a surface
+    nearer than the vertex. The distance is that of the inside
     and outside vertex sets to each other (a Euclidean distance transform
     on the lattice), half a cell off so that the surface lies between them:
 
