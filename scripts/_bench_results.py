@@ -885,7 +885,7 @@ def thin_headline(rows, results=RESULTS) -> str:
         _quality_source(when) + "The thin shapes of `mi_flexicubes.sdf.thin_shapes` (parts 2 cells of the 64^3 grid "
         "thick, tilted off its axes: a plate, a sword's blade and crossguard, a cube's wire frame, a ring), "
         "fitted at 64^3, 1000 iterations, 128^2 images; `views (batch)`: the rig and the views per iteration; "
-        "`init`: the initial SDF (`sphere`, the default, or `hull`, the visual hull of the training masks); "
+        "`init`: the initial SDF (`sphere`, the default, or `hull`, the visual hull of the training masks, carved in front of their depth where the fit has depth); "
         "`mesh.ply`: `as extracted` is the FlexiCubes mesh of the paper's inference split (the larger gamma "
         "product), the fit's default writes it with the `angle` split and its needle edges collapsed "
         "(`mi_flexicubes.slivers`; `--split gamma --keep-slivers` for the other). `components`: the fit's / "
@@ -915,7 +915,7 @@ def open_headline(rows, results=RESULTS) -> str:
     order = {m: i for i, m in enumerate(OPEN)}
     sel.sort(key=lambda r: (order[r["mesh"]], _thin_options(r)))
     body = [[r["mesh"], f"{r['views']} ({r['batch']})", "masks only" if r.get("depth") == "False" else
-             "masks + depth", _g(r["w_dev"]), r.get("init") or "sphere", output_label(r),
+             "masks + depth", _sdf(r), _g(r["w_dev"]), r.get("init") or "sphere", output_label(r),
              fmt(r.get("far_pct"), ".1f"), fmt(r["cd"], ".3g"), fmt(r["f1"], ".3f"), fmt(r["sa_lt_10deg_pct"], ".2f"),
              _components(r), fmt(r.get("mask_iou"), ".3f"), _int(r["faces"])] for r in sel]
     when = sorted({r["date"] for r in sel})
@@ -926,10 +926,11 @@ def open_headline(rows, results=RESULTS) -> str:
         "belly cut away: the legs gone, the inside seen from below). The fit is closed, so it must close the "
         "openings somewhere; `far %`: the share of the fit's area more than 0.01 from the reference (a filled "
         "inside). `init`: `sphere` (the default) or `hull`: the training masks' visual hull carved in front "
-        "of the depth, so that the inside the openings show starts empty. 64^3, 1000 iterations, 128^2 "
-        "images; no SDF loss (it needs a closed reference). Columns as in the thin-shape table; metrics: "
+        "of the depth. `SDF loss`: off, or the shell of 3/4 of a cell on each side of the open reference "
+        "(`--w-sdf`). 64^3, 1000 iterations, 128^2 images. Columns as in the thin-shape table; metrics: "
         "[metrics.md](metrics.md).", "",
-        *_table(["mesh", "views (batch)", "images", "L_dev", "init", "mesh.ply", "far %", "CD", "F1", "SA<10 %",
+        *_table(["mesh", "views (batch)", "images", "SDF loss", "L_dev", "init", "mesh.ply", "far %", "CD", "F1",
+                 "SA<10 %",
                  "components", "mask IoU", "faces"], body)])
 
 
