@@ -161,7 +161,7 @@ def test_bad_references(tmp_path):
     (empty_folder / "cameras.json").write_text(json.dumps(
         {"fov": 40, "views": [{"mask": "a.exr", "to_world": eye}, {"mask": "b.exr", "to_world": eye}]}))
     with pytest.raises(RunError, match="view 0 .*the mask is empty"):
-        Reconstruction(str(empty_folder), str(tmp_path / "o4"), small())
+        Reconstruction(str(empty_folder), str(tmp_path / "o4"), small(views=None))  # a folder brings its views
     (empty_folder / "cameras.json").write_text(json.dumps({"fov": 40, "views": [{"mask": "a.exr"}]}))
     with pytest.raises(RunError, match="to_world"):
         Reconstruction(str(empty_folder), str(tmp_path / "o5"), small())
