@@ -44,9 +44,14 @@ def open_mesh(name: str) -> str:
         keep &= c[:, 1] > cut["below"]
     m = trimesh.Trimesh(m.vertices, m.faces[keep], process=False)
     m.remove_unreferenced_vertices()
+    return _write(m, path)
+
+
+def _write(mesh, path: str) -> str:
+    """``mesh`` (a trimesh.Trimesh) written to ``path`` atomically; ``path``."""
     os.makedirs(THIN_DIR, exist_ok=True)
     tmp = path + ".tmp.ply"
-    m.export(tmp)
+    mesh.export(tmp)
     os.replace(tmp, path)
     return path
 
@@ -72,11 +77,7 @@ def thin_mesh(name: str) -> str:
     fc = mf.FlexiCubes(THIN_RES)
     v, faces = fc.extract(f(fc.grid_vertices), training=False,
                           grad_func=None if shape == "ring" else grad).numpy()
-    os.makedirs(THIN_DIR, exist_ok=True)
-    tmp = path + ".tmp.ply"
-    trimesh.Trimesh(v, faces, process=False).export(tmp)
-    os.replace(tmp, path)
-    return path
+    return _write(trimesh.Trimesh(v, faces, process=False), path)
 
 
 def mesh_path(name: str) -> str:

@@ -27,7 +27,8 @@ def mesh_names(names=None) -> list[str]:
             sys.exit(f"--meshes: expected meshes of {where}, got {', '.join(missing)}")
         return list(names)
     if os.path.isdir(SHARED):
-        return sorted(os.path.splitext(f)[0] for f in os.listdir(SHARED) if f.endswith(".obj")) + list(THIN) + list(OPEN)
+        shared = sorted(os.path.splitext(f)[0] for f in os.listdir(SHARED) if f.endswith(".obj"))
+        return shared + list(THIN) + list(OPEN)
     print(f"{SHARED} not found (the shared benchmark meshes): measuring the bundled spot.obj, the thin "
           f"and the open shapes only", flush=True)
     return ["spot", *THIN, *OPEN]

@@ -100,8 +100,8 @@ class FitConfig:
                             "distance", gt=0.0)
     init: str = _opt("sphere", "initial SDF: sphere, random, hull (the visual hull of the masks, carved in "
                      "front of the depth where the fit has depth: every part they see, thin ones included, is "
-                     "there from the start, and the space they see through, such as an open scan's inside, carved), or a .npy/.npz SDF file or a mesh "
-                     "file")
+                     "there from the start, and the space they see through, such as an open scan's inside, "
+                     "carved), or a .npy/.npz SDF file or a mesh file")
     checkpoint_every: int = _opt(100, "iterations between checkpoints (also written at the end)", min=1)
     snapshot_every: int = _opt(50, "iterations between the snapshots of evolution.png (0: none)", min=0)
     depth: bool = _opt(True, "use the depth of the references", flag="no-depth",

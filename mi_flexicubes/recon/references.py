@@ -262,8 +262,8 @@ def visual_hull_sdf(cameras, masks, grid, depths=None, margin: float = CARVE_MAR
     the least depth on the object in the window :math:`W` of pixels around
     the vertex's that spans ``margin`` :math:`m` cells each side at the
     object's median depth (at least 3x3), less :math:`m` cells: a surface
-    seen at a grazing angle is not carved through. A view that does not see a vertex does not
-    carve it. Depth carves the space the views see through that the masks
+    seen at a grazing angle is not carved through. A view that does not
+    see a vertex does not carve it. Depth carves the space the views see through that the masks
     do not: concavities, and the inside of an open scan seen through its
     openings, along the rays that pass more than the window from a surface
     nearer than the vertex. The distance is that of the inside
@@ -277,30 +277,24 @@ def visual_hull_sdf(cameras, masks, grid, depths=None, margin: float = CARVE_MAR
     with :math:`h` the cell and :math:`d` in cells. The hull holds every part
     the masks see, thin ones included; the fit then carves what only depth
     or more views tell apart. RunError where no vertex is inside."""
-    from scipy.ndimage import distance_transform_edt
-
-    from scipy.ndimage import minimum_filter
+    from scipy.ndimage import distance_transform_edt, minimum_filter
 
     p = grid.vertex_positions_numpy()
     h = float(np.min(grid.cell))
     inside = np.ones(len(p), bool)
-    for k, (c, m) in enumerate(zip(cameras, masks)):
+    for i, (c, m) in enumerate(zip(cameras, masks)):
         m = np.asarray(m)
         uv, z = c.project(p)
         ix, iy = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
         seen = (z > 0) & (ix >= 0) & (iy >= 0) & (ix < m.shape[1]) & (iy < m.shape[0])
         out = np.zeros(len(p), bool)
         out[seen] = m[iy[seen], ix[seen]] <= 0.5
-        d = None if depths is None else depths[k]
-        if d is not None:
-            d = np.asarray(d, np.float64).reshape(m.shape)
+        d = None if depths is None or depths[i] is None else np.asarray(depths[i], np.float64).reshape(m.shape)
+        if d is not None and (d > 0).any():
             on = d > 0
-            if not on.any():
-                inside &= ~out
-                continue
-            # the window: ``margin`` cells wide at the object's median depth
-            k = int(np.ceil(margin * h * float(c.focal) / float(np.median(d[on])))) if margin > 0 else 0
-            near = minimum_filter(np.where(on, d, np.inf), size=2 * max(k, 1) + 1, mode="nearest")
+            # the window: ``margin`` cells each side at the object's median depth, at least 3x3
+            half = int(np.ceil(margin * h * float(c.focal) / float(np.median(d[on])))) if margin > 0 else 0
+            near = minimum_filter(np.where(on, d, np.inf), size=2 * max(half, 1) + 1, mode="nearest")
             dist = np.linalg.norm(p[seen] - c.center, axis=1)
             out[seen] |= dist < near[iy[seen], ix[seen]] - margin * h
         inside &= ~out
