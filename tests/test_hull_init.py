@@ -61,10 +61,56 @@ def test_a_view_that_does_not_see_a_vertex_does_not_carve_it():
     np.testing.assert_array_equal(s, s2)
 
 
+def test_a_few_wrong_masks_do_not_tunnel_through_the_hull_unless_the_vote_is_off():
+    grid = Grid.create(24)
+    p = grid.vertex_positions_numpy()
+    r = np.linalg.norm(p, axis=1)
+    cams, masks = _six_views()
+    # one view's mask misses a disc on the ball: its ray cone would carve a tunnel
+    bad = [m.copy() for m in masks]
+    yy, xx = np.mgrid[:96, :96]
+    bad[0][(xx - 48) ** 2 + (yy - 48) ** 2 < 8 ** 2] = 0.0
+    deep = r < R - 2 * grid.cell[0]
+    s = visual_hull_sdf(cams, bad, grid)
+    assert np.all(s[deep] < 0)
+    clean = visual_hull_sdf(cams, masks, grid) < 0
+    assert np.all(clean[s < 0]) and np.mean((s < 0)[clean]) > 0.98  # a few vertices at the rim, no tunnel
+    # the vote is what keeps it: the strict hull (tolerance 0) is tunnelled
+    strict = visual_hull_sdf(cams, bad, grid, tolerance=0.0)
+    assert np.any(strict[deep] > 0)
+    # two of the six views (the +x and -x ones, along one line through the
+    # ball), more than a quarter: a tunnel
+    bad[1][(xx - 48) ** 2 + (yy - 48) ** 2 < 8 ** 2] = 0.0
+    assert np.any(visual_hull_sdf(cams, bad, grid)[deep] > 0)
+
+
+def test_carved_space_that_the_hull_encloses_is_filled(monkeypatch):
+    import scipy.ndimage
+
+    grid = Grid.create(24)
+    cams, masks = _six_views()
+    yy, xx = np.mgrid[:96, :96]
+    disc = (xx - 48) ** 2 + (yy - 48) ** 2 < 8 ** 2
+    # the +x and +y views miss a disc at the centre: their rays cross only
+    # inside the ball, where two of six views vote the vertices out
+    bad = [m.copy() for m in masks]
+    for i in (0, 2):
+        bad[i][disc] = 0.0
+    p = grid.vertex_positions_numpy()
+    deep = np.linalg.norm(p, axis=1) < R - 2 * grid.cell[0]
+    s = visual_hull_sdf(cams, bad, grid)
+    assert np.all(s[deep] < 0)
+    # the filling is what keeps it: without it the crossing is a cavity
+    monkeypatch.setattr(scipy.ndimage, "binary_fill_holes", lambda a: a)
+    hollow = visual_hull_sdf(cams, bad, grid)
+    assert np.any(hollow[deep] > 0)
+
+
 def test_an_empty_hull_is_a_clear_error_and_the_option_is_checked():
     grid = Grid.create(16)
     cams, masks = _six_views()
     masks[2] = np.zeros_like(masks[2])
+    masks[4] = np.zeros_like(masks[4])  # two of six views: more than the tolerance
     with pytest.raises(RunError, match="^init: the masks' visual hull has no grid vertex inside"):
         visual_hull_sdf(cams, masks, grid)
     validate(FitConfig(init="hull"))

@@ -98,10 +98,10 @@ class FitConfig:
     sdf_samples: int = _opt(1000, "SDF-loss points per iteration with --sdf-loss mesh", min=2, max=30000)
     sdf_scale: float = _opt(4.0, "with --sdf-loss grid: fit the grid SDF to this multiple of the reference's "
                             "distance", gt=0.0)
-    init: str = _opt("sphere", "initial SDF: sphere, random, hull (the visual hull of the masks, carved in "
-                     "front of the depth where the fit has depth: every part they see, thin ones included, is "
-                     "there from the start, and the space they see through, such as an open scan's inside, "
-                     "carved), or a .npy/.npz SDF file or a mesh file")
+    init: str = _opt("hull", "initial SDF: hull (the visual hull of the training masks, by a vote that a few "
+                     "wrong masks do not tunnel through, carved in front of the depth where the fit has depth: "
+                     "every part they see, thin ones included, is there from the start), sphere, random, or a "
+                     ".npy/.npz SDF file or a mesh file")
     checkpoint_every: int = _opt(100, "iterations between checkpoints (also written at the end)", min=1)
     snapshot_every: int = _opt(50, "iterations between the snapshots of evolution.png (0: none)", min=0)
     depth: bool = _opt(True, "use the depth of the references", flag="no-depth",

@@ -279,8 +279,9 @@ class Loop:
                 kept = checkpoint_file is not None and os.path.isfile(checkpoint_file)
                 raise DivergedError(f"the surface vanished at iteration {it} (the SDF has no sign change left); "
                                + ("the last checkpoint is kept; " if kept else "")
-                               + "try a smaller learning rate (lr_sdf, --lr-sdf) or another init (init 'hull', "
-                                 "--init hull: every part the masks see is there from the start)") from None
+                               + "try a smaller learning rate (lr_sdf, --lr-sdf)"
+                               + ("" if cfg.init == "hull" else " or init 'hull' (--init hull: every part the masks "
+                                  "see is there from the start)")) from None
             if bar:
                 bar.update(it, loss)
             if snapshot is not None and cfg.snapshot_every and it % cfg.snapshot_every == 0:

@@ -244,31 +244,46 @@ def _hull(cameras, masks, lo, hi, n):
 #: the nearest depth within this many cells of its pixel to be carved (cells)
 CARVE_MARGIN = 1.0
 
+#: the vote of ``init="hull"``: the share of the views that see a vertex
+#: which may place it off their mask and still leave it inside
+HULL_TOLERANCE = 0.25
 
-def visual_hull_sdf(cameras, masks, grid, depths=None, margin: float = CARVE_MARGIN) -> np.ndarray:
+
+def visual_hull_sdf(cameras, masks, grid, depths=None, margin: float = CARVE_MARGIN,
+                    tolerance: float = HULL_TOLERANCE) -> np.ndarray:
     r"""The initial SDF ``init="hull"``: the visual hull of the masks on the
     grid's vertices, carved in front of the depth where there is depth, as a
     signed distance (numpy, one value per vertex, grid order, in the grid's
     units).
 
-    A vertex is inside when every view that sees it (in front of the camera,
-    within its image) sees it on a mask pixel above 0.5 and, with
+    Each view that sees a vertex (in front of the camera, within its image)
+    votes it out when its pixel's mask is at most 0.5; a vertex is outside
+    when more than ``tolerance`` :math:`\tau` of the :math:`n` views that
+    see it vote it out (:math:`\text{votes} > \tau n`). With
+    :math:`\tau = 0` this is the visual hull; a larger :math:`\tau` keeps a
+    part that a few masks miss (a pixel wrongly off the object, a chunk cut
+    out, a pose slightly off) instead of carving a tunnel through it, and
+    keeps a little more of the free space next to large flat faces, which
+    the fit carves. A view that does not see a vertex does not vote. With
     ``depths`` (per view: (H, W) distances along the pixel rays, 0 off the
-    object; or None), no nearer than the surface its pixel sees:
+    object; or None), a view also carves a vertex it sees nearer than the
+    surface there:
 
     .. math::
-        \lVert p - o \rVert \ge \min_{W} d - m \, h,
+        \lVert p - o \rVert < \min_{W} d - m \, h,
 
     the least depth on the object in the window :math:`W` of pixels around
     the vertex's that spans ``margin`` :math:`m` cells each side at the
     object's median depth (at least 3x3), less :math:`m` cells: a surface
-    seen at a grazing angle is not carved through. A view that does not
-    see a vertex does not carve it. Depth carves the space the views see through that the masks
-    do not: concavities, and the inside of an open scan seen through its
-    openings, along the rays that pass more than the window from a surface
-    nearer than the vertex. The distance is that of the inside
-    and outside vertex sets to each other (a Euclidean distance transform
-    on the lattice), half a cell off so that the surface lies between them:
+    seen at a grazing angle is not carved through, nor is one behind a
+    wrong depth far beyond it (the window's least depth is the nearest).
+    Depth carves the space the views see through that the masks do not:
+    concavities, and the inside of an open scan seen through its openings,
+    along the rays that pass more than the window from a surface nearer
+    than the vertex. Carved space enclosed by the kept vertices is filled:
+    no view can see it. The distance is that of the inside and outside
+    vertex sets to each other (a Euclidean distance transform on the
+    lattice), half a cell off so that the surface lies between them:
 
     .. math::
         s = h \, (d_{out} - \tfrac12) \text{ outside}, \qquad
@@ -277,11 +292,13 @@ def visual_hull_sdf(cameras, masks, grid, depths=None, margin: float = CARVE_MAR
     with :math:`h` the cell and :math:`d` in cells. The hull holds every part
     the masks see, thin ones included; the fit then carves what only depth
     or more views tell apart. RunError where no vertex is inside."""
-    from scipy.ndimage import distance_transform_edt, minimum_filter
+    from scipy.ndimage import binary_fill_holes, distance_transform_edt, minimum_filter
 
     p = grid.vertex_positions_numpy()
     h = float(np.min(grid.cell))
-    inside = np.ones(len(p), bool)
+    votes = np.zeros(len(p), np.int32)
+    views = np.zeros(len(p), np.int32)
+    carved = np.zeros(len(p), bool)
     for i, (c, m) in enumerate(zip(cameras, masks)):
         m = np.asarray(m)
         uv, z = c.project(p)
@@ -296,12 +313,14 @@ def visual_hull_sdf(cameras, masks, grid, depths=None, margin: float = CARVE_MAR
             half = int(np.ceil(margin * h * float(c.focal) / float(np.median(d[on])))) if margin > 0 else 0
             near = minimum_filter(np.where(on, d, np.inf), size=2 * max(half, 1) + 1, mode="nearest")
             dist = np.linalg.norm(p[seen] - c.center, axis=1)
-            out[seen] |= dist < near[iy[seen], ix[seen]] - margin * h
-        inside &= ~out
+            carved[seen] |= dist < near[iy[seen], ix[seen]] - margin * h
+        votes += out
+        views += seen
+    inside = (votes <= tolerance * views) & ~carved
     if not inside.any():
         raise RunError("init: the masks' visual hull has no grid vertex inside (use init 'sphere')")
     nx, ny, nz = (r + 1 for r in grid.res)
-    occ = inside.reshape(nz, ny, nx)
+    occ = binary_fill_holes(inside.reshape(nz, ny, nx))
     cell = np.asarray(grid.cell, np.float64)[::-1]  # (z, y, x) spacing
     d_out = distance_transform_edt(~occ, sampling=cell)
     d_in = distance_transform_edt(occ, sampling=cell) if not occ.all() else np.full(occ.shape, np.inf)
