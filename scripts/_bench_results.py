@@ -34,10 +34,14 @@ EXTRACTED = dict(split="gamma", collapse_slivers="False")
 #: the options of the rows measured before they were recorded
 BEFORE = dict(init="sphere", **EXTRACTED)
 
+#: the fit's defaults among the recorded options: the start from the voting
+#: visual hull, mesh.ply by the angle split with its needles collapsed
+DEFAULTS = dict(init="hull", split="angle", collapse_slivers="True")
+
 #: the options of the headline quality table (docs/benchmarks.md): 64 views,
 #: 8 per iteration, the fit's other defaults
 HEADLINE = dict(res="64", iters="1000", views="64", batch="8", image_size="128", depth="True", depth_loss="norm",
-                w_dev="0.5", **BEFORE)
+                w_dev="0.5", **DEFAULTS)
 
 #: the options recorded with a colour measurement
 COLOR_OPTIONS = ["res", "iters", "views", "batch", "image_size", "holdout", "depth", "color"]
@@ -73,6 +77,7 @@ COLUMNS = {
         "cd", "f1", "sa_lt_10deg_pct", "non_manifold_edges", "non_manifold_vertices", "components", "faces",
         "mask_iou", "heldout_mask_iou", "psnr", "heldout_psnr", "seconds"],
     "fit_imperfect": ["date", "mesh", "condition", "res", "iters", "views", "batch", "image_size", "source_size",
+                      "init",
                       "cd", "f1", "sa_lt_10deg_pct", "non_manifold_edges", "non_manifold_vertices", "components",
                       "faces", "mask_iou", "heldout_mask_iou", "seconds"],
     "edge_sites": ["date", "mesh"] + OPTIONS + [
@@ -180,7 +185,7 @@ def options_label(r) -> str:
     depth = f"depth `{r['depth_loss']}`" if r.get("depth", "True") != "False" else "masks only (no depth)"
     out, init = output_label(r), r.get("init") or "sphere"
     return (f"{r['res']}^3, {r['views']} views ({r['batch']} per it.), {r['image_size']}^2, {depth}, "
-            f"L_dev {_g(r['w_dev'])}, {r['iters']} it." + ("" if init == "sphere" else f", init {init}")
+            f"L_dev {_g(r['w_dev'])}, {r['iters']} it., init {init}"
             + ("" if out == "as extracted" else f"; mesh.ply: {out}"))
 
 
@@ -643,7 +648,7 @@ IMPERFECT_MEANING = {
 
 #: the options of the headline imperfect-data table (docs/benchmarks.md)
 IMPERFECT_HEADLINE = dict(res="64", iters="500", views="32", batch="4", image_size="128", source_size="512")
-_IMPERFECT_OPTIONS = ["res", "iters", "views", "batch", "image_size", "source_size"]
+_IMPERFECT_OPTIONS = ["res", "iters", "views", "batch", "image_size", "source_size", "init"]
 
 
 def _imperfect_options(r) -> str:
@@ -672,12 +677,12 @@ def _imperfect_cells(r, rows) -> list:
     cd0, f10 = (_num(clean["cd"]), _num(clean["f1"])) if clean else (None, None)
     ratio = "-" if cd is None or not cd0 else f"{cd / cd0:.2f}"
     diff = "-" if f1 is None or f10 is None else f"{f1 - f10:+.3f}"
-    return [r["mesh"], r["condition"], fmt(r["cd"], ".3g"), ratio, fmt(r["f1"], ".3f"), diff,
+    return [r["mesh"], r.get("init") or "sphere", r["condition"], fmt(r["cd"], ".3g"), ratio, fmt(r["f1"], ".3f"), diff,
             fmt(r["sa_lt_10deg_pct"], ".2f"), f"{_int(r['non_manifold_edges'])} / {_int(r['non_manifold_vertices'])}",
             _int(r["components"]), _int(r["faces"]), fmt(r["mask_iou"], ".3f"), fmt(r["heldout_mask_iou"], ".3f")]
 
 
-IMPERFECT_HEADER = ["mesh", "condition", "CD", "CD / clean", "F1", "F1 - clean", "SA<10 %", "non-manifold e / v",
+IMPERFECT_HEADER = ["mesh", "init", "condition", "CD", "CD / clean", "F1", "F1 - clean", "SA<10 %", "non-manifold e / v",
                     "components", "faces", "mask IoU", "held-out IoU"]
 
 
@@ -688,7 +693,8 @@ def _imperfect_text(doc_prefix) -> str:
         "the source size (square), its masks binarised (a photograph's cut-out is binary); each condition "
         "corrupts the masks or the cameras (`mi_flexicubes.recon.corrupt`, seeded), writes them as an image "
         "folder in the project's `cameras.json` format (8-bit PNG masks) and fits from it with masks only "
-        "(no depth: photographs have none), the library area-resampling the masks to the fit's image size. "
+        "(no depth: photographs have none), the library area-resampling the masks to the fit's image size; "
+        "`init`: the fit's start, the voting visual hull of the masks (`hull`, the default) or `sphere`. "
         "`clean` thus also measures images much larger than the fit's (e.g. 512^2 masks fitted at 128^2). "
         f"Conditions: {meaning}. Scored against the reference with the metrics of "
         f"[metrics.md]({doc_prefix}{METRICS_DOC}); `CD / clean` and `F1 - clean` against the `clean` row of the "
@@ -885,7 +891,9 @@ def thin_headline(rows, results=RESULTS) -> str:
         _quality_source(when) + "The thin shapes of `mi_flexicubes.sdf.thin_shapes` (parts 2 cells of the 64^3 grid "
         "thick, tilted off its axes: a plate, a sword's blade and crossguard, a cube's wire frame, a ring), "
         "fitted at 64^3, 1000 iterations, 128^2 images; `views (batch)`: the rig and the views per iteration; "
-        "`init`: the initial SDF (`sphere`, the default, or `hull`, the visual hull of the training masks, carved in front of their depth where the fit has depth); "
+        "`init`: the initial SDF (`hull`, the default: the training masks' visual hull by a vote, a vertex carved "
+        "where more than a quarter of the views that see it place it off their mask, and carved in front of "
+        "their depth where the fit has depth; or `sphere`); "
         "`mesh.ply`: `as extracted` is the FlexiCubes mesh of the paper's inference split (the larger gamma "
         "product), the fit's default writes it with the `angle` split and its needle edges collapsed "
         "(`mi_flexicubes.slivers`; `--split gamma --keep-slivers` for the other). `components`: the fit's / "
@@ -925,8 +933,8 @@ def open_headline(rows, results=RESULTS) -> str:
         "surface cut away, on its flank and under its belly) and `open_shell` (Spot with everything below its "
         "belly cut away: the legs gone, the inside seen from below). The fit is closed, so it must close the "
         "openings somewhere; `far %`: the share of the fit's area more than 0.01 from the reference (a filled "
-        "inside). `init`: `sphere` (the default) or `hull`: the training masks' visual hull carved in front "
-        "of the depth. `SDF loss`: off, or the shell of 3/4 of a cell on each side of the open reference "
+        "inside). `init`: `hull` (the default: the training masks' voting visual hull carved in front "
+        "of the depth) or `sphere`. `SDF loss`: off, or the shell of 3/4 of a cell on each side of the open reference "
         "(`--w-sdf`). 64^3, 1000 iterations, 128^2 images. Columns as in the thin-shape table; metrics: "
         "[metrics.md](metrics.md).", "",
         *_table(["mesh", "views (batch)", "images", "SDF loss", "L_dev", "init", "mesh.ply", "far %", "CD", "F1",

@@ -57,11 +57,11 @@ MIXED_FOV = (35.0, 50.0)
 MIXED_OFFSET = 0.02
 
 #: the fit's options this benchmark sets (FitConfig fields), and its defaults
-FIT_FIELDS = ["res", "iters", "views", "batch", "image_size", "seed", "holdout"]
+FIT_FIELDS = ["res", "iters", "views", "batch", "image_size", "seed", "holdout", "init"]
 FIT_DEFAULTS = dict(res=64, iters=500, views=32, batch=4, image_size=128, depth=False)
 
 #: the CSV's key: a new measurement of these replaces the old one
-KEY = ["mesh", "condition", "res", "iters", "views", "batch", "image_size", "source_size"]
+KEY = ["mesh", "condition", "res", "iters", "views", "batch", "image_size", "source_size", "init"]
 
 
 def _rng(seed, condition, view):
@@ -245,6 +245,7 @@ def run_label(name, condition, cfg, source_size, seed) -> str:
         parts.append(f"-seed{cfg.seed}")
     if cfg.holdout != base.holdout:
         parts.append(f"-holdout{cfg.holdout}")
+    parts.append(f"-init{cfg.init}")
     return "".join(parts)
 
 
@@ -309,7 +310,7 @@ def main():
                   f"mask IoU {rep.get('mask_iou')}", flush=True)
             row = dict(date=time.strftime("%Y-%m-%d"), mesh=name, condition=condition, res=cfg.res,
                        iters=cfg.iters, views=cfg.views, batch=cfg.batch, image_size=cfg.image_size,
-                       source_size=a.source_size, seconds=seconds, mask_iou=rep.get("mask_iou"),
+                       source_size=a.source_size, init=cfg.init, seconds=seconds, mask_iou=rep.get("mask_iou"),
                        heldout_mask_iou=rep.get("heldout_mask_iou"), faces=m.get("faces"),
                        **{k: m.get(k) for k in ("cd", "f1", "sa_lt_10deg_pct", "non_manifold_edges",
                                                 "non_manifold_vertices", "components")})

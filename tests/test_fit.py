@@ -23,7 +23,8 @@ def small(**kw):
 
 
 def test_short_reconstruction_improves(tmp_path):
-    rec = Reconstruction(SPOT, str(tmp_path / "run"), small(tets=True))
+    # from the sphere, far from the reference: the default hull starts near it
+    rec = Reconstruction(SPOT, str(tmp_path / "run"), small(tets=True, init="sphere"))
     v0, f0 = rec.final_mesh()
     ref_v, ref_f = rec.ref_mesh
     cd0 = mesh_metrics((v0 - rec.center) * rec.scale, f0, ref_v, ref_f, n_points=20000)["cd"]
@@ -75,7 +76,8 @@ def _params(out):
 
 
 def test_resume_reproduces_an_uninterrupted_run(tmp_path):
-    cfg = small(iters=12, checkpoint_every=4, snapshot_every=0, depth=False)
+    # from the sphere: the thresholds below were measured on its paths
+    cfg = small(iters=12, checkpoint_every=4, snapshot_every=0, depth=False, init="sphere")
     # two uninterrupted runs: a resumed run must agree with one of them
     fit(SPOT, str(tmp_path / "a"), cfg, progress=False)
     fit(SPOT, str(tmp_path / "a2"), cfg, progress=False)
@@ -113,7 +115,7 @@ def test_final_mesh_is_that_of_the_final_parameters_and_a_finished_run_resumes(t
     import mi_flexicubes as mf
     from mi_flexicubes.fit import load_reference_mesh
 
-    cfg = small(iters=6, checkpoint_every=3, snapshot_every=0, collapse_slivers=False)
+    cfg = small(iters=6, checkpoint_every=3, snapshot_every=0, collapse_slivers=False, drop_floaters=False)
     rep = fit(SPOT, str(tmp_path / "a"), cfg, progress=False)
     p, it = _params(tmp_path / "a")
     assert it == 5
@@ -455,6 +457,31 @@ def test_adaptive_refinement_in_the_loop_and_resume(tmp_path):
     assert is_closed_manifold(rec_b.final_mesh()[1])
 
 
+def test_the_surface_never_reaches_the_box_and_stays_closed(tmp_path):
+    """The vertices on the box's faces are kept outside after every step
+    (:meth:`Loop.keep_faces_outside`): a start that crosses the box (a
+    square prism along z, open at both ends) is closed after one step, and
+    stays closed; the rest of the SDF is left as Adam made it."""
+    from helpers import is_closed_manifold
+    from mi_flexicubes.grid import Grid
+    from mi_flexicubes.recon.loop import FACE_SDF
+
+    res = 16
+    p = Grid.create(res).vertex_positions_numpy()
+    prism = (np.max(np.abs(p[:, :2]), axis=1) - 0.5).astype(np.float32)
+    np.save(tmp_path / "prism.npy", prism)
+    rec = Reconstruction(SPOT, str(tmp_path / "a"), small(init=str(tmp_path / "prism.npy"), iters=3,
+                                                         snapshot_every=0, drop_floaters=False))
+    _, f0 = rec.final_mesh()
+    assert not is_closed_manifold(f0)  # the start is open at z = -1 and 1
+    rec.run(progress=False)
+    _, f1 = rec.final_mesh()
+    assert is_closed_manifold(f1)
+    sdf = rec.opt["object.sdf"].numpy()
+    face = np.any(np.abs(np.abs(p) - 1.0) < 1e-6, axis=1)
+    assert np.all(sdf[face] >= FACE_SDF) and np.any(sdf[~face] < 0)
+
+
 def dr_width(x):
     import drjit as dr
 
@@ -555,7 +582,8 @@ def test_drop_bubbles_writes_the_outputs_without_them(tmp_path):
     from mi_flexicubes.bubbles import count_bubbles
     from mi_flexicubes.metrics import count_components
 
-    cfg = small(iters=4, snapshot_every=0, drop_floaters=False)
+    # from the sphere: its short fit is far from the bubble's site
+    cfg = small(iters=4, snapshot_every=0, drop_floaters=False, init="sphere")
     rec = Reconstruction(SPOT, str(tmp_path / "a"), cfg)
     base = rec.run(progress=False)
     sdf = rec.opt["object.sdf"].numpy()
@@ -580,7 +608,8 @@ def test_drop_bubbles_writes_the_outputs_without_them(tmp_path):
     assert len(mesh.faces) == without["faces"]
     # an output option: a finished run resumed with it is the same run (from
     # its checkpoint, without the flipped vertex)
-    again = fit(SPOT, str(tmp_path / "a"), small(iters=4, snapshot_every=0, drop_bubbles=True, drop_floaters=False),
+    again = fit(SPOT, str(tmp_path / "a"), small(iters=4, snapshot_every=0, drop_bubbles=True, drop_floaters=False,
+                                                       init="sphere"),
                 resume=True,
                 progress=False)
     assert again["bubbles_removed"] == own and again["faces"] == base["faces"] - 12 * own
@@ -635,7 +664,8 @@ def test_floaters_are_removed_by_default_and_reported(tmp_path):
 
     from mi_flexicubes.metrics import count_components
 
-    cfg = small(iters=4, snapshot_every=0, drop_floaters=False)
+    # from the sphere: its short fit is far from the bubble's site
+    cfg = small(iters=4, snapshot_every=0, drop_floaters=False, init="sphere")
     rec = Reconstruction(SPOT, str(tmp_path / "a"), cfg)
     kept = rec.run(progress=False)
     sdf = rec.opt["object.sdf"].numpy()

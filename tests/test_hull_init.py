@@ -163,3 +163,22 @@ def test_depth_carves_the_inside_that_an_opening_shows_and_keeps_a_closed_inside
     # the margin is what keeps the sheet: with none, most of it is carved too
     thin = visual_hull_sdf(cams, masks, grid, depths, margin=0.0)
     assert np.mean((thin < 0)[lower]) < np.mean(inside[lower])
+
+
+def test_a_hull_that_fills_the_box_is_closed_at_its_faces():
+    """Masks that cover every image keep every vertex: the box's faces are
+    outside all the same, so that the extracted surface is closed."""
+    import mitsuba as mi
+
+    import mi_flexicubes as mf
+    from helpers import is_closed_manifold
+
+    grid = Grid.create(12)
+    cams, masks = _six_views()
+    full = [np.ones_like(m) for m in masks]
+    s = visual_hull_sdf(cams, full, grid)
+    p = grid.vertex_positions_numpy()
+    face = np.any(np.abs(np.abs(p) - 1.0) < 1e-6, axis=1)
+    assert np.all(s[face] > 0) and np.all(s[~face] < 0)
+    v, f = mf.FlexiCubes(12).extract(mi.Float(s)).numpy()
+    assert is_closed_manifold(f)

@@ -216,9 +216,9 @@ def test_the_frame_maps_a_checkpoint_back_to_the_reference(tmp_path):
     import mi_flexicubes as mf
 
     out = tmp_path / "o"
-    # mesh.ply as extracted (no needle collapsed), to compare vertex for vertex
+    # mesh.ply as extracted (no needle collapsed, no floater removed), to compare vertex for vertex
     cfg = FitConfig(res=12, iters=4, views=3, image_size=32, batch=2, spp=2, snapshot_every=0,
-                    collapse_slivers=False)
+                    collapse_slivers=False, drop_floaters=False)
     rep = fit(SPOT, str(out), cfg, progress=False)
     frame = rep["frame"]
     assert json.loads((out / "run.json").read_text())["frame"] == frame

@@ -34,6 +34,10 @@ HISTORY_COLUMNS = ("iteration", "loss", "mask", "depth", "l_dev", "sign", "sdf",
 #: the optimiser's key of the colour field (:class:`~.appearance.ColorField`)
 COLOR_KEY = "appearance.color"
 
+#: the least SDF of the vertices on the box's faces after each step: they
+#: stay outside, so that the surface never reaches the box and stays closed
+FACE_SDF = 1e-4
+
 
 class Loop:
     """The optimisation of ``shape`` (the ``flexicubes`` shape of ``scene``)
@@ -86,6 +90,20 @@ class Loop:
         for k in self.keys:
             self.opt[k] = self.appearance.raw if k == COLOR_KEY else self.params[k]
         self.set_learning_rates(1.0)
+        # the vertices on the box's faces
+        v = self.shape.cells().vertices
+        lo, hi = v.min(0), v.max(0)
+        tol = 1e-6 * float(np.max(hi - lo))
+        self.box_face = mi.Bool(np.any((v <= lo + tol) | (v >= hi - tol), axis=1))
+
+    def keep_faces_outside(self) -> None:
+        """The projection after each Adam step: the SDF of the vertices on the
+        box's faces raised to :data:`FACE_SDF` where it fell below (the
+        optimiser's state is kept). A surface that reached the box's faces
+        would be open there."""
+        k = self.key("sdf")
+        sdf = self.opt[k]
+        self.opt[k] = dr.select(self.box_face, dr.maximum(sdf, FACE_SDF), sdf)
 
     def set_learning_rates(self, factor: float) -> None:
         """Each parameter's learning rate (``lr_sdf``, ``lr_deform``,
@@ -133,6 +151,7 @@ class Loop:
         dr.backward(reg if tracking else image_loss + reg, flags=dr.ADFlag.Default | dr.ADFlag.AllowNoGrad)
         mark("backward")
         self.opt.step()
+        self.keep_faces_outside()
         mark("step")
         total = l_mask * cfg.w_mask + l_depth * cfg.w_depth + l_rgb * cfg.w_rgb + float(reg[0])
         self.history.append([it, total, l_mask, l_depth, float(l_dev[0]), float(l_sign[0]), l_sdf, l_rgb])

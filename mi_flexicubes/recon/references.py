@@ -281,7 +281,8 @@ def visual_hull_sdf(cameras, masks, grid, depths=None, margin: float = CARVE_MAR
     concavities, and the inside of an open scan seen through its openings,
     along the rays that pass more than the window from a surface nearer
     than the vertex. Carved space enclosed by the kept vertices is filled:
-    no view can see it. The distance is that of the inside and outside
+    no view can see it; the vertices on the box's faces are outside, so that
+    the surface is closed. The distance is that of the inside and outside
     vertex sets to each other (a Euclidean distance transform on the
     lattice), half a cell off so that the surface lies between them:
 
@@ -321,6 +322,10 @@ def visual_hull_sdf(cameras, masks, grid, depths=None, margin: float = CARVE_MAR
         raise RunError("init: the masks' visual hull has no grid vertex inside (use init 'sphere')")
     nx, ny, nz = (r + 1 for r in grid.res)
     occ = binary_fill_holes(inside.reshape(nz, ny, nx))
+    # the box's faces outside, as the sphere's: a surface the grid can close
+    occ[[0, -1], :, :] = occ[:, [0, -1], :] = occ[:, :, [0, -1]] = False
+    if not occ.any():
+        raise RunError("init: the masks' visual hull has no grid vertex inside (use init 'sphere')")
     cell = np.asarray(grid.cell, np.float64)[::-1]  # (z, y, x) spacing
     d_out = distance_transform_edt(~occ, sampling=cell)
     d_in = distance_transform_edt(occ, sampling=cell) if not occ.all() else np.full(occ.shape, np.inf)
