@@ -780,8 +780,9 @@ def masks_only_headline(rows, results=RESULTS) -> str:
     lines = [
         title, "",
         "Generated from `docs/results/fit_quality.csv` by `scripts/bench_fit_quality.py --tables` (masks-only "
-        f"fits measured {', '.join(when)}; the masks + depth rows are the quality table's). "
-        "64^3, 1000 iterations, 128^2 images, L_dev 0.5, no SDF loss; `views (batch)`: the rig's views and "
+        f"fits measured {', '.join(when)}; the masks + depth rows: the fits of the same options with depth). "
+        "64^3, 1000 iterations, 128^2 images, L_dev 0.5, no SDF loss, from the sphere (`--init sphere`, the "
+        "default when they were measured) and the mesh as extracted; `views (batch)`: the rig's views and "
         "those rendered per iteration. Metrics: [metrics.md](metrics.md) (ECD and EF1 count only on the "
         "shapes with enough reference edge points; spot has 9). A silhouette cannot see a concavity that "
         "no view sees through (the visual hull's limit): without depth, those stay filled; "
@@ -826,7 +827,7 @@ def masks_only_options_headline(rows, results=RESULTS) -> str:
     when = sorted({r["date"] for r in pick})
     return "\n".join([
         title, "",
-        _quality_source(when) + "Masks only (no depth), 64 views, 64^3, 1000 iterations, 128^2 images, no SDF loss; "
+        _quality_source(when) + "Masks only (no depth), 64 views, 64^3, 1000 iterations, 128^2 images, no SDF loss, from the sphere (`--init sphere`, the default when they were measured); "
         "`batch`: the views rendered per iteration, `L_dev`: its weight. "
         + (f"The highest mean F1: batch {best_f1[0]}, L_dev {best_f1[1]:g}; the lowest mean CD: batch {best[0]}, "
            f"L_dev {best[1]:g} (block's CD is mostly its pockets, which no silhouette sees). " if best else "")
