@@ -56,7 +56,7 @@ COLUMNS = {
         "components_reference", "far_pct", "mask_iou"],
     "metric_floor": ["date", "mesh", "edge_points_reference", "cd", "f1", "ecd", "ecd_l1", "ef1",
                      "in_gt_5deg_pct", "sa_lt_10deg_pct", "self_intersecting_edges", "f1_side1", "cd_side18",
-                     "f1_side18"],
+                     "f1_side18", "mask_iou_self"],
     "edge_seeds": ["date", "mesh", "scored"] + OPTIONS + [
         "seeds", "edge_points_scored", "edge_points_reference", "ecd_median", "ecd_min", "ecd_max",
         "ecd_seeds_ok", "ef1_median", "ef1_min", "ef1_max", "ef1_seeds_ok", "wide_creases_pct"],
@@ -277,7 +277,8 @@ def floor_table(rows) -> str:
     body = [[r["mesh"], r["date"], _int(r["edge_points_reference"]), fmt(r["cd"], ".3g"), fmt(r["f1"], ".3f"),
              fmt(r["ecd"], ".3g"), fmt(r["ecd_l1"], ".3g"), fmt(r["ef1"], ".2f"), fmt(r["in_gt_5deg_pct"], ".1f"),
              fmt(r["sa_lt_10deg_pct"], ".2f"), _int(r["self_intersecting_edges"]), fmt(r["f1_side1"], ".3f"),
-             fmt(r["cd_side18"], ".3g"), fmt(r["f1_side18"], ".2f")] for r in rows]
+             fmt(r["cd_side18"], ".3g"), fmt(r["f1_side18"], ".2f"), fmt(r.get("mask_iou_self"), ".3f")]
+            for r in rows]
     lines = [
         "# Metric floor: each reference against itself",
         "",
@@ -288,10 +289,12 @@ def floor_table(rows) -> str:
         "own unit cube); the last two columns: CD and F1 in the fit's frame (longest side 1.8, "
         "`normalize=None`), where F1 at 0.003 is bounded by the sampling density far below 1. Where the "
         "reference has few edge points (koala, spot), ECD and EF1 change with the sampling seed: "
-        "[edge_seeds.md](edge_seeds.md) repeats them over ten.",
+        "[edge_seeds.md](edge_seeds.md) repeats them over ten. `mask IoU`: the reference itself rendered "
+        "again (another sampling seed) against its references at the fit's default rig (8 views, 128^2), "
+        "the score a perfect fit gets; parts a few pixels wide lower it.",
         "",
         *_table(["mesh", "date", "reference edge points", "CD", "F1", "ECD", "ECD L1", "EF1", "IN>5 %", "SA<10 %",
-                 "self-intersecting edges", "F1, side 1", "CD, side 1.8", "F1, side 1.8"], body),
+                 "self-intersecting edges", "F1, side 1", "CD, side 1.8", "F1, side 1.8", "mask IoU"], body),
     ]
     return "\n".join(lines) + "\n"
 
@@ -907,6 +910,13 @@ def thin_headline(rows, results=RESULTS) -> str:
     if f1_ratio:
         lines += ["", "Mean F1 of the thin shapes against the shared meshes' at the same options: "
                   + "; ".join(f1_ratio) + "."]
+    floor = {r["mesh"]: r.get("mask_iou_self") for r in read_rows("metric_floor", results)}
+    own = [f"{m} {float(floor[m]):.3f}" for m in THIN if floor.get(m)]
+    if own:
+        lines += ["", "The mask IoU of each thin reference itself, rendered again at 8 views "
+                  "([results/metric_floor.md](results/metric_floor.md)), the score of a perfect fit: "
+                  + ", ".join(own) + ": on a part about 3 pixels wide most pixels lie on its rim, where a "
+                  "coverage near one half flips between two renders."]
     return "\n".join(lines)
 
 

@@ -69,6 +69,28 @@ QUALITY_METRICS = ["cd", "f1", "ecd", "ecd_l1", "ef1", "in_gt_5deg_pct", "sa_lt_
                    "non_manifold_vertices", "edge_points_reconstruction", "edge_points_reference"]
 
 
+def own_mask_iou(name) -> float:
+    """The mask IoU of the reference mesh itself, rendered again (another
+    sampling seed) against its references at the fit's default rig: the
+    score of a perfect fit (``mask_iou``, training views)."""
+    import mitsuba as mi
+    import numpy as np
+    import trimesh
+
+    from mi_flexicubes import render as R
+    from mi_flexicubes.fit import FitConfig
+    from mi_flexicubes.recon.references import mask_iou
+    from mi_flexicubes.recon.run import Reconstruction
+
+    with tempfile.TemporaryDirectory() as d:
+        rec = Reconstruction(mesh_path(name), os.path.join(d, "run"), FitConfig(iters=1, init="sphere"))
+        v, f = rec.ref_mesh  # the grid's frame, as the fit's mesh
+        path = os.path.join(d, "reference.ply")
+        trimesh.Trimesh(np.asarray(v), np.asarray(f), process=False).export(path)
+        scene = mi.load_dict(R.mask_scene_dict({"type": "ply", "filename": path}, rec.cameras))
+        return mask_iou(scene, rec.ref_mask, rec.train)
+
+
 def calibration(names):
     """Rows of the metric floor: each normalised reference against itself."""
     from mi_flexicubes.metrics import mesh_metrics
@@ -80,9 +102,10 @@ def calibration(names):
         m = mesh_metrics(v, f, v, f)
         raw = mesh_metrics(v, f, v, f, normalize=None)
         side1 = mesh_metrics(v / 1.8, f, v / 1.8, f, normalize=None)
-        print(name, json.dumps(m), flush=True)
+        iou = own_mask_iou(name)
+        print(name, json.dumps(m), f"mask IoU {iou:.4f}", flush=True)
         rows.append(dict(date=time.strftime("%Y-%m-%d"), mesh=name, f1_side1=side1["f1"], cd_side18=raw["cd"],
-                         f1_side18=raw["f1"], **{k: m[k] for k in (
+                         f1_side18=raw["f1"], mask_iou_self=iou, **{k: m[k] for k in (
                              "edge_points_reference", "cd", "f1", "ecd", "ecd_l1", "ef1", "in_gt_5deg_pct",
                              "sa_lt_10deg_pct", "self_intersecting_edges")}))
     return rows

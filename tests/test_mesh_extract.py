@@ -141,9 +141,9 @@ def test_empty_results_exit_3(tmp_path, capsys):
 def test_run_checkpoint_maps_back_onto_mesh_ply(tmp_path, capsys):
     from mi_flexicubes.fit import FitConfig, fit
 
-    # the run's mesh.ply as extracted: the paper's split, nothing collapsed
+    # the run's mesh.ply as extracted: the paper's split, nothing collapsed or removed
     cfg = FitConfig(res=16, iters=10, views=4, image_size=32, batch=2, spp=2, checkpoint_every=10,
-                    snapshot_every=10, split="gamma", collapse_slivers=False)
+                    snapshot_every=10, split="gamma", collapse_slivers=False, drop_floaters=False)
     run = tmp_path / "run"
     fit(resources.demo_mesh(), str(run), cfg, progress=False)
     out = tmp_path / "re.ply"
