@@ -143,6 +143,26 @@ def test_reconstruction_from_images(tmp_path):
     assert "metrics" not in report and report["mask_iou"] > 0.5
 
 
+def test_a_fits_own_folder_is_a_cameras_json_folder(tmp_path):
+    """views.json copied as cameras.json beside references/: each view's
+    ``reference`` is read as its mask, with the fit's poses and fov."""
+    import shutil
+
+    from mi_flexicubes.recon.formats import read_cameras_json
+
+    first = tmp_path / "first"
+    rec = Reconstruction(SPOT, str(first), small(iters=1))
+    folder = tmp_path / "images"
+    shutil.copytree(first / "references", folder / "references")
+    shutil.copy(first / "views.json", folder / "cameras.json")
+    ds = read_cameras_json(str(folder / "cameras.json"))
+    assert len(ds.frames) == len(rec.poses)
+    assert ds.frames[1].mask.endswith("view_001.exr")
+    assert np.allclose(ds.frames[1].camera.to_world, rec.poses[1])
+    report = fit(str(folder), str(tmp_path / "out"), small(iters=5), progress=False)
+    assert report["mask_iou"] > 0.5
+
+
 def test_bad_references(tmp_path):
     with pytest.raises(RunError, match="no such file"):
         Reconstruction(str(tmp_path / "missing.obj"), str(tmp_path / "o1"), small())

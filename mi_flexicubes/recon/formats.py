@@ -138,7 +138,9 @@ def read_cameras_json(path: str) -> Dataset:
     "d0.exr", "to_world": [[...4x4...]]}, ...]}``, Mitsuba's axes, in the
     grid's frame already (masks only: the mask is the image; any size per
     view); a view may give its own ``fov`` and ``principal_point_offset_x/y``
-    (Mitsuba's). The default scene frame is the identity."""
+    (Mitsuba's). A view's ``reference`` (a fit's ``views.json``, beside its
+    ``references/``) is read as its ``mask``. The default scene frame is the
+    identity."""
     folder = os.path.dirname(path)
     try:
         with open(path) as fh:
@@ -152,6 +154,8 @@ def read_cameras_json(path: str) -> Dataset:
     frames = []
     for i, v in enumerate(views):
         where = f"view {i} of {path}"
+        if isinstance(v, dict) and "mask" not in v and "reference" in v:
+            v = {**v, "mask": v["reference"]}  # a fit's views.json: its reference EXR's mask channel
         if not isinstance(v, dict) or "to_world" not in v or "mask" not in v:
             raise RunError(f"reference: view {i} of {path} needs 'mask' and 'to_world'")
         f = float(v.get("fov", fov)) if isinstance(v.get("fov", fov), (int, float)) else float("nan")
