@@ -334,8 +334,12 @@ def initial_sdf(fc: FlexiCubes, init: str) -> np.ndarray:
     if ext in (".npy", ".npz"):
         from .inputs import as_flat
 
+        with open(init, "rb") as fh:
+            magic = fh.read(6)
+        if magic != b"\x93NUMPY" and magic[:2] != b"PK":  # neither a .npy nor a zip (.npz)
+            raise ValueError(f"init: {init} is not a numpy {ext} file")
         try:
-            arr = np.load(init)
+            arr = np.load(init, allow_pickle=False)
         except Exception as e:  # numpy raises several types for foreign files
             raise ValueError(f"init: cannot read {init}: {e}") from None
         if ext == ".npz":

@@ -150,6 +150,14 @@ def test_an_init_mesh_without_triangles_is_one_line(tmp_path, capsys):
     assert rc == 2 and "init:" in _one_line(err) and "empty.obj" in err
 
 
+def test_an_init_file_that_is_not_numpy_is_one_line(tmp_path, capsys):
+    junk = tmp_path / "junk.npy"
+    junk.write_text("not an array\n")
+    rc, err = _run(["fit", SPOT, "--out", str(tmp_path / "o"), "--init", str(junk)] + SMALL, capsys)
+    assert rc == 2 and f"--init: {junk} is not a numpy .npy file" in _one_line(err), err
+    assert "pickle" not in err
+
+
 def test_usage_errors_exit_2_and_variant_goes_anywhere(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["fit", SPOT])  # no --out
