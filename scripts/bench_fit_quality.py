@@ -74,8 +74,6 @@ def own_mask_iou(name) -> float:
     sampling seed) against its references at the fit's default rig: the
     score of a perfect fit (``mask_iou``, training views)."""
     import mitsuba as mi
-    import numpy as np
-    import trimesh
 
     from mi_flexicubes import render as R
     from mi_flexicubes.fit import FitConfig
@@ -85,9 +83,7 @@ def own_mask_iou(name) -> float:
     with tempfile.TemporaryDirectory() as d:
         rec = Reconstruction(mesh_path(name), os.path.join(d, "run"), FitConfig(iters=1, init="sphere"))
         v, f = rec.ref_mesh  # the grid's frame, as the fit's mesh
-        path = os.path.join(d, "reference.ply")
-        trimesh.Trimesh(np.asarray(v), np.asarray(f), process=False).export(path)
-        scene = mi.load_dict(R.mask_scene_dict({"type": "ply", "filename": path}, rec.cameras))
+        scene = mi.load_dict(R.mask_scene_dict(R.mesh_shape(v, f), rec.cameras))
         return mask_iou(scene, rec.ref_mask, rec.train)
 
 

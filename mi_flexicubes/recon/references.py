@@ -225,6 +225,18 @@ def _axes_meeting_point(cameras) -> np.ndarray:
     return np.linalg.solve(A, b)
 
 
+def _project_on_mask(camera, mask, p):
+    """``(seen, on, ix, iy)`` for the points ``p`` (N, 3) in one view: seen
+    (in front of the camera, within its image), on a mask pixel above 0.5
+    (seen ones only), and their pixel columns and rows."""
+    uv, z = camera.project(p)
+    ix, iy = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
+    seen = (z > 0) & (ix >= 0) & (iy >= 0) & (ix < mask.shape[1]) & (iy < mask.shape[0])
+    on = np.zeros(len(p), bool)
+    on[seen] = mask[iy[seen], ix[seen]] > 0.5
+    return seen, on, ix, iy
+
+
 def _hull(cameras, masks, lo, hi, n):
     """Lattice points (n^3 in the box lo, hi) inside every view's mask (in
     front of the camera, in its image, on a pixel above 0.5)."""
@@ -232,10 +244,7 @@ def _hull(cameras, masks, lo, hi, n):
     p = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     keep = np.ones(len(p), bool)
     for c, m in zip(cameras, masks):
-        uv, z = c.project(p[keep])
-        ix, iy = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
-        ok = (z > 0) & (ix >= 0) & (iy >= 0) & (ix < m.shape[1]) & (iy < m.shape[0])
-        ok[ok] = m[iy[ok], ix[ok]] > 0.5
+        _, ok, _, _ = _project_on_mask(c, np.asarray(m), p[keep])
         keep[np.nonzero(keep)[0][~ok]] = False
     return p[keep], (hi - lo) / (n - 1)
 
@@ -302,11 +311,7 @@ def visual_hull_sdf(cameras, masks, grid, depths=None, margin: float = CARVE_MAR
     carved = np.zeros(len(p), bool)
     for i, (c, m) in enumerate(zip(cameras, masks)):
         m = np.asarray(m)
-        uv, z = c.project(p)
-        ix, iy = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
-        seen = (z > 0) & (ix >= 0) & (iy >= 0) & (ix < m.shape[1]) & (iy < m.shape[0])
-        out = np.zeros(len(p), bool)
-        out[seen] = m[iy[seen], ix[seen]] <= 0.5
+        seen, on_mask, ix, iy = _project_on_mask(c, m, p)
         d = None if depths is None or depths[i] is None else np.asarray(depths[i], np.float64).reshape(m.shape)
         if d is not None and (d > 0).any():
             on = d > 0
@@ -315,11 +320,9 @@ def visual_hull_sdf(cameras, masks, grid, depths=None, margin: float = CARVE_MAR
             near = minimum_filter(np.where(on, d, np.inf), size=2 * max(half, 1) + 1, mode="nearest")
             dist = np.linalg.norm(p[seen] - c.center, axis=1)
             carved[seen] |= dist < near[iy[seen], ix[seen]] - margin * h
-        votes += out
+        votes += seen & ~on_mask
         views += seen
     inside = (votes <= tolerance * views) & ~carved
-    if not inside.any():
-        raise RunError("init: the masks' visual hull has no grid vertex inside (use init 'sphere')")
     nx, ny, nz = (r + 1 for r in grid.res)
     occ = binary_fill_holes(inside.reshape(nz, ny, nx))
     # the box's faces outside, as the sphere's: a surface the grid can close
