@@ -1,5 +1,6 @@
 """The flexicubes Mitsuba shape plugin."""
 
+import gc
 import os
 
 import drjit as dr
@@ -71,12 +72,25 @@ def test_init_from_files(tmp_path):
             mi.load_string(XML.format(init=bad))
 
 
+#: above the vertex counts of the test below (about 2,000)
+CAPACITY = 6000
+
+
 @pytest.mark.parametrize("octree", [False, True], ids=["grid", "octree"])
 def test_no_recompiles_after_warm_up_when_the_topology_changes(octree):
     """Kernel history: after warm-up, new vertex and face counts compile nothing
-    (on the grid, and on an octree refined in half of the box)."""
+    (on the grid, and on an octree refined in half of the box) while the
+    padded capacity holds them. A capacity that grows does compile again:
+    Mitsuba's backward pass of the vertex positions inside a virtual call
+    scatters into per-thread copies of the buffer (``ReduceMode.Expand``)
+    whose size is a kernel literal, so the capacity is set above the sizes
+    this test reaches, and checked."""
+    # earlier tests' scenes freed now, not by a collection in the middle of
+    # this one (the shapes' registry is part of the virtual calls' kernels)
+    gc.collect()
     views = R.fibonacci_views(2, 3.2)
-    scene = mi.load_dict(R.mask_scene_dict({"type": "flexicubes", "resolution": 20}, views, 32, 40.0))
+    scene = mi.load_dict(R.mask_scene_dict({"type": "flexicubes", "resolution": 20, "capacity": CAPACITY},
+                                           views, 32, 40.0))
     if octree:
         shape = scene.shapes()[0]
         shape.refine(shape.cells().leaf_min[:, 0] < 0)
@@ -111,4 +125,5 @@ def test_no_recompiles_after_warm_up_when_the_topology_changes(octree):
     # three warm-up steps compile what a step needs (both sensors, the
     # optimiser's first steps); afterwards the topology keeps changing
     assert len(set(counts[3:])) > 1, counts
+    assert shape.adapter.capacity == CAPACITY, (shape.adapter.capacity, counts)
     assert misses[3:] == [0] * 5, misses
