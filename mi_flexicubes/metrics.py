@@ -55,6 +55,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .slivers import min_angles
+
 
 def sample_surface(v, f, n: int, seed: int = 0):
     """``(points (n, 3), normals (n, 3))``: ``n`` points uniformly by area
@@ -109,19 +111,9 @@ def normalization(v_ref):
     return (lo + hi) / 2, 1.0 / diag
 
 
-def triangle_min_angles(v, f):
-    """(F,) smallest angle of each triangle, in degrees (0 for degenerate ones)."""
-    t = np.asarray(v, np.float64)[np.asarray(f)]
-    out = np.full(len(f), 180.0)
-    for i in range(3):
-        a = t[:, (i + 1) % 3] - t[:, i]
-        b = t[:, (i + 2) % 3] - t[:, i]
-        na, nb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
-        cos = np.einsum("ij,ij->i", a, b) / np.maximum(na * nb, 1e-30)
-        ang = np.degrees(np.arccos(np.clip(cos, -1, 1)))
-        ang[(na == 0) | (nb == 0)] = 0.0
-        out = np.minimum(out, ang)
-    return out
+#: (F,) smallest angle of each triangle, in degrees (0 for degenerate ones):
+#: :func:`mi_flexicubes.slivers.min_angles`, the one definition
+triangle_min_angles = min_angles
 
 
 def merge_by_position(v, f):
