@@ -105,6 +105,10 @@ PARAMS = ("sdf", "alpha", "beta", "gamma", "deform")
 #: the shape's properties and their defaults (see the module docstring)
 PROPERTIES = ("resolution", "bbox_min", "bbox_max", "init", "training", "capacity")
 
+#: the least SDF that :meth:`closed_sdf` leaves on the box's faces: outside,
+#: by less than any step moves a vertex
+BOX_FACE_SDF = 1e-4
+
 
 class EmptySurfaceError(RuntimeError):
     """The FlexiCubes SDF has no sign change: there is no surface to write."""
@@ -411,6 +415,7 @@ def shape_class():
             #: the adaptive octree once refined (None: the uniform grid)
             self.octree = None
             self._uniform_tree = None  # cells() of the grid, built when asked
+            self._box_face = None  # (cells, mi.Bool per vertex) of closed_sdf
             self.extract()
 
         def extract(self, training: bool | None = None, sdf=None, split: str = "gamma"):
@@ -544,6 +549,30 @@ def shape_class():
                 g = self.fc.grid
                 self._uniform_tree = Octree.uniform(g.res, (tuple(g.bbox_min), tuple(g.bbox_max)))
             return self._uniform_tree
+
+        def closed_sdf(self, sdf, value: float = BOX_FACE_SDF):
+            """``sdf`` (one value per vertex of :meth:`cells`) with the
+            vertices on the box's faces raised to ``value`` where they are
+            below it. The extracted surface is closed only where it stays
+            inside the box; one that reaches a face is open there. In an
+            optimisation loop, after each step::
+
+                opt["object.sdf"] = shape.closed_sdf(opt["object.sdf"])
+                params.update(opt)
+
+            (the assignment keeps Adam's state for the parameter). ValueError
+            when ``sdf`` has another size."""
+            cells = self.cells()
+            if self._box_face is None or self._box_face[0] is not cells:
+                v = cells.vertices
+                lo, hi = v.min(0), v.max(0)
+                tol = 1e-6 * float(np.max(hi - lo))
+                self._box_face = (cells, mi.Bool(np.any((v <= lo + tol) | (v >= hi - tol), axis=1)))
+            face = self._box_face[1]
+            if dr.width(sdf) != dr.width(face):
+                raise ValueError(f"closed_sdf: sdf has {dr.width(sdf)} values; the shape's cells have "
+                                 f"{dr.width(face)} vertices")
+            return dr.select(face, dr.maximum(sdf, value), sdf)
 
         def refine(self, mask):
             """Split the leaves (cubes) where ``mask`` holds, carry the

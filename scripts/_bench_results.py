@@ -740,8 +740,10 @@ def imperfect_headline(rows, results=RESULTS) -> str:
 # -- masks only against masks and depth (scripts/bench_fit_quality.py) --------------
 
 #: the options of the masks-only table besides views, batch and depth
-MASKS_ONLY_FIXED = dict(res="64", iters="1000", image_size="128", depth_loss="norm", w_dev="0.5", w_sdf="0",
-                        **BEFORE)
+MASKS_ONLY_FIXED = dict(res="64", iters="1000", image_size="128", depth_loss="norm", w_dev="0.5", w_sdf="0")
+
+#: the starts and outputs of that table: the earlier defaults and the fit's
+MASKS_ONLY_STARTS = (BEFORE, DEFAULTS)
 
 #: the (views, batch) of each view count in that table
 MASKS_ONLY_RIGS = {("8", "4"), ("32", "8"), ("64", "8")}
@@ -751,51 +753,68 @@ MASKS_ONLY_OPTIONS_FIXED = dict(res="64", iters="1000", views="64", image_size="
                                 **BEFORE)
 
 
+def _start(r) -> int | None:
+    """The index in :data:`MASKS_ONLY_STARTS` of a row's start and output, or None."""
+    for i, opts in enumerate(MASKS_ONLY_STARTS):
+        if all(_same(r.get(k) or BEFORE[k], v) for k, v in opts.items()):
+            return i
+    return None
+
+
+def _start_label(i: int) -> str:
+    o = MASKS_ONLY_STARTS[i]
+    return f"{o['init']}, {output_label(o)}"
+
+
 def masks_only_headline(rows, results=RESULTS) -> str:
     """Per mesh with a masks-only fit: each view count measured, masks only
     beside masks and depth (the SDF loss off: photographs have no reference
-    mesh)."""
+    mesh), from the sphere as extracted (the earlier defaults) and from the
+    hull with the fit's output (the defaults now)."""
+    fixed = lambda r: (all(_same(r[k], v) for k, v in MASKS_ONLY_FIXED.items())  # noqa: E731
+                       and _start(r) is not None)
     meshes = []
     for r in rows:
-        if (r.get("depth") == "False" and r["mesh"] not in THIN and r["mesh"] not in OPEN
-                and all(_same(r[k], v) for k, v in MASKS_ONLY_FIXED.items())):
+        if r.get("depth") == "False" and r["mesh"] not in THIN and r["mesh"] not in OPEN and fixed(r):
             if r["mesh"] not in meshes:
                 meshes.append(r["mesh"])
-    pick = [r for r in rows if r["mesh"] in meshes and all(_same(r[k], v) for k, v in MASKS_ONLY_FIXED.items())
-            and (r["views"], r["batch"]) in MASKS_ONLY_RIGS]
+    pick = [r for r in rows if r["mesh"] in meshes and fixed(r) and (r["views"], r["batch"]) in MASKS_ONLY_RIGS]
     title = "## Masks only against masks and depth"
     if not pick:
         return f"{title}\n\nNot measured yet (`scripts/bench_fit_quality.py --options masks-only`, and `8-views-masks-only`, `32-views-masks-only`)."
     views = sorted({int(r["views"]) for r in pick})
     order = {m: i for i, m in enumerate(meshes)}
-    pick.sort(key=lambda r: (order[r["mesh"]], int(r["views"]), r.get("depth") == "False"))
+    pick.sort(key=lambda r: (order[r["mesh"]], int(r["views"]), _start(r), r.get("depth") == "False"))
     body = [[r["mesh"], f"{r['views']} ({r['batch']})", "masks only" if r.get("depth") == "False" else
-             "masks + depth", fmt(r["cd"], ".3g"), fmt(r["f1"], ".3f"), fmt(r["ecd"], ".3g"), fmt(r["ef1"], ".2f"),
-             fmt(r["sa_lt_10deg_pct"], ".2f"), f"{_int(r['non_manifold_edges'])} / {_int(r['non_manifold_vertices'])}",
-             _int(r["faces"])] for r in pick]
+             "masks + depth", _start_label(_start(r)), fmt(r["cd"], ".3g"), fmt(r["f1"], ".3f"), fmt(r["ecd"], ".3g"),
+             fmt(r["ef1"], ".2f"), fmt(r["sa_lt_10deg_pct"], ".2f"),
+             f"{_int(r['non_manifold_edges'])} / {_int(r['non_manifold_vertices'])}", _int(r["faces"])] for r in pick]
     means = []
     for v in views:
-        for depth in ("True", "False"):
-            sel = [r for r in pick if int(r["views"]) == v and r.get("depth", "True") == depth]
-            if len({r["mesh"] for r in sel}) == len(meshes):
-                mean = lambda k: f"{np.mean([float(r[k]) for r in sel]):.3g}"  # noqa: E731
-                means.append([f"mean of {len(meshes)}", str(v), "masks only" if depth == "False" else
-                              "masks + depth", mean("cd"), f"{np.mean([float(r['f1']) for r in sel]):.3f}", "-", "-",
-                              f"{np.mean([float(r['sa_lt_10deg_pct']) for r in sel]):.2f}", "-", "-"])
+        for i in range(len(MASKS_ONLY_STARTS)):
+            for depth in ("True", "False"):
+                sel = [r for r in pick if int(r["views"]) == v and r.get("depth", "True") == depth and _start(r) == i]
+                if len({r["mesh"] for r in sel}) == len(meshes):
+                    mean = lambda k: f"{np.mean([float(r[k]) for r in sel]):.3g}"  # noqa: E731
+                    means.append([f"mean of {len(meshes)}", str(v), "masks only" if depth == "False" else
+                                  "masks + depth", _start_label(i), mean("cd"),
+                                  f"{np.mean([float(r['f1']) for r in sel]):.3f}", "-", "-",
+                                  f"{np.mean([float(r['sa_lt_10deg_pct']) for r in sel]):.2f}", "-", "-"])
     when = sorted({r["date"] for r in pick if r.get("depth") == "False"})
     lines = [
         title, "",
         "Generated from `docs/results/fit_quality.csv` by `scripts/bench_fit_quality.py --tables` (masks-only "
         f"fits measured {', '.join(when)}; the masks + depth rows: the fits of the same options with depth). "
-        "64^3, 1000 iterations, 128^2 images, L_dev 0.5, no SDF loss, from the sphere (`--init sphere`, the "
-        "default when they were measured) and the mesh as extracted; `views (batch)`: the rig's views and "
-        "those rendered per iteration. Metrics: [metrics.md](metrics.md) (ECD and EF1 count only on the "
-        "shapes with enough reference edge points; spot has 9). A silhouette cannot see a concavity that "
-        "no view sees through (the visual hull's limit): without depth, those stay filled; "
-        "[photogrammetry.md](photogrammetry.md#masks-only) shows where. A mean is given where every mesh "
-        "has the row.", "",
-        *_table(["mesh", "views (batch)", "images", "CD", "F1", "ECD", "EF1", "SA<10 %", "non-manifold e / v",
-                 "faces"], body + means)]
+        "64^3, 1000 iterations, 128^2 images, L_dev 0.5, no SDF loss; `views (batch)`: the rig's views and "
+        "those rendered per iteration; `start, mesh.ply`: from the sphere with the mesh as extracted (the "
+        "defaults of the earlier fits, `--init sphere --split gamma --keep-slivers`) or from the masks' "
+        "voting visual hull with the angle split and needles collapsed (the fit's defaults). Metrics: "
+        "[metrics.md](metrics.md) (ECD and EF1 count only on the shapes with enough reference edge points; "
+        "spot has 9). A silhouette cannot see a concavity that no view sees through (the visual hull's "
+        "limit): without depth, those stay filled; [photogrammetry.md](photogrammetry.md#masks-only) shows "
+        "where. A mean is given where every mesh has the row.", "",
+        *_table(["mesh", "views (batch)", "images", "start, mesh.ply", "CD", "F1", "ECD", "EF1", "SA<10 %",
+                 "non-manifold e / v", "faces"], body + means)]
     return "\n".join(lines)
 
 

@@ -127,3 +127,42 @@ def test_no_recompiles_after_warm_up_when_the_topology_changes(octree):
     assert len(set(counts[3:])) > 1, counts
     assert shape.adapter.capacity == CAPACITY, (shape.adapter.capacity, counts)
     assert misses[3:] == [0] * 5, misses
+
+
+def test_closed_sdf_keeps_a_users_surface_closed_at_the_box(tmp_path):
+    """``shape.closed_sdf`` in a Mitsuba user's loop: a start that crosses the
+    box (a square prism along z) extracts an open surface; after one Adam
+    step with the SDF passed through ``closed_sdf`` the surface is closed,
+    on the grid and on a refined octree; without it, it stays open."""
+    from helpers import is_closed_manifold
+    from mi_flexicubes.grid import Grid
+    from mi_flexicubes.shape import BOX_FACE_SDF
+
+    p = Grid.create(16).vertex_positions_numpy()
+    np.save(tmp_path / "prism.npy", (np.max(np.abs(p[:, :2]), axis=1) - 0.5).astype(np.float32))
+    views = R.fibonacci_views(2, 3.2)
+    for refine, close in ((False, False), (False, True), (True, True)):
+        scene = mi.load_dict(R.mask_scene_dict(
+            {"type": "flexicubes", "resolution": 16, "init": str(tmp_path / "prism.npy")}, views, 32, 40.0))
+        shape = scene.shapes()[0]
+        if refine:
+            shape.refine(shape.cells().leaf_min[:, 2] < -0.5)
+        params = mi.traverse(scene)
+        opt = mi.ad.Adam(lr=0.01)
+        opt["object.sdf"] = params["object.sdf"]
+        params.update(opt)
+        assert not is_closed_manifold(shape.result.numpy()[1])
+        img = mi.render(scene, params, sensor=0, spp=2, seed=0)
+        dr.backward(dr.mean(dr.abs(img - 0.5)))
+        opt.step()
+        if close:
+            opt["object.sdf"] = shape.closed_sdf(opt["object.sdf"])
+        params.update(opt)
+        assert is_closed_manifold(shape.result.numpy()[1]) == close, (refine, close)
+        if close:
+            v = shape.cells().vertices
+            face = np.any((v <= v.min(0) + 1e-6) | (v >= v.max(0) - 1e-6), axis=1)
+            sdf = opt["object.sdf"].numpy()
+            assert np.all(sdf[face] >= BOX_FACE_SDF) and np.any(sdf[~face] < 0)
+    with pytest.raises(ValueError, match="closed_sdf: sdf has 3 values"):
+        shape.closed_sdf(mi.Float(1, 2, 3))

@@ -22,7 +22,7 @@ import mitsuba as mi
 import numpy as np
 
 from .. import render as R
-from ..shape import PARAMS, EmptySurfaceError
+from ..shape import BOX_FACE_SDF, PARAMS, EmptySurfaceError
 from .config import DivergedError
 from .losses import sign_regularizer
 from .progress import Progress, poll_interrupt
@@ -34,9 +34,10 @@ HISTORY_COLUMNS = ("iteration", "loss", "mask", "depth", "l_dev", "sign", "sdf",
 #: the optimiser's key of the colour field (:class:`~.appearance.ColorField`)
 COLOR_KEY = "appearance.color"
 
-#: the least SDF of the vertices on the box's faces after each step: they
-#: stay outside, so that the surface never reaches the box and stays closed
-FACE_SDF = 1e-4
+#: the least SDF of the vertices on the box's faces after each step
+#: (``shape.closed_sdf``'s): they stay outside, so that the surface never
+#: reaches the box and stays closed
+FACE_SDF = BOX_FACE_SDF
 
 
 class Loop:
@@ -90,20 +91,14 @@ class Loop:
         for k in self.keys:
             self.opt[k] = self.appearance.raw if k == COLOR_KEY else self.params[k]
         self.set_learning_rates(1.0)
-        # the vertices on the box's faces
-        v = self.shape.cells().vertices
-        lo, hi = v.min(0), v.max(0)
-        tol = 1e-6 * float(np.max(hi - lo))
-        self.box_face = mi.Bool(np.any((v <= lo + tol) | (v >= hi - tol), axis=1))
 
     def keep_faces_outside(self) -> None:
         """The projection after each Adam step: the SDF of the vertices on the
-        box's faces raised to :data:`FACE_SDF` where it fell below (the
-        optimiser's state is kept). A surface that reached the box's faces
-        would be open there."""
+        box's faces raised to :data:`FACE_SDF` where it fell below
+        (``shape.closed_sdf``; the optimiser's state is kept). A surface that
+        reached the box's faces would be open there."""
         k = self.key("sdf")
-        sdf = self.opt[k]
-        self.opt[k] = dr.select(self.box_face, dr.maximum(sdf, FACE_SDF), sdf)
+        self.opt[k] = self.shape.closed_sdf(self.opt[k], FACE_SDF)
 
     def set_learning_rates(self, factor: float) -> None:
         """Each parameter's learning rate (``lr_sdf``, ``lr_deform``,
