@@ -388,7 +388,7 @@ def cmd_demo(args):
         return rc
     m = report["metrics"]
     print(json.dumps({"faces": report["faces"], "mask_iou": round(report["mask_iou"], 4),
-                      "chamfer": m["cd"], "f1": round(m["f1"], 3),
+                      "cd": m["cd"], "f1": round(m["f1"], 3),
                       "non_manifold_edges": m["non_manifold_edges"]}, indent=2))
     print(f"mesh: {os.path.join(args.out, 'mesh.ply')}; renders: {os.path.join(args.out, 'renders')}; "
           f"metrics: {os.path.join(args.out, 'metrics.json')}")

@@ -560,8 +560,11 @@ def shape_class():
                 opt["object.sdf"] = shape.closed_sdf(opt["object.sdf"])
                 params.update(opt)
 
-            (the assignment keeps Adam's state for the parameter). ValueError
-            when ``sdf`` has another size."""
+            (the assignment keeps Adam's state for the parameter). ``sdf``
+            may also be a numpy array (then the result is a new ``mi.Float``).
+            ValueError when it has another size."""
+            if not isinstance(sdf, mi.Float):
+                sdf = mi.Float(np.asarray(sdf, np.float32).reshape(-1))
             cells = self.cells()
             if self._box_face is None or self._box_face[0] is not cells:
                 v = cells.vertices

@@ -164,5 +164,8 @@ def test_closed_sdf_keeps_a_users_surface_closed_at_the_box(tmp_path):
             face = np.any((v <= v.min(0) + 1e-6) | (v >= v.max(0) - 1e-6), axis=1)
             sdf = opt["object.sdf"].numpy()
             assert np.all(sdf[face] >= BOX_FACE_SDF) and np.any(sdf[~face] < 0)
-    with pytest.raises(ValueError, match="closed_sdf: sdf has 3 values"):
-        shape.closed_sdf(mi.Float(1, 2, 3))
+    for bad in (mi.Float(1, 2, 3), np.zeros(3, np.float32)):
+        with pytest.raises(ValueError, match="closed_sdf: sdf has 3 values"):
+            shape.closed_sdf(bad)
+    n = dr.width(shape.sdf)
+    assert np.all(shape.closed_sdf(-np.ones(n, np.float32)).numpy()[face] == BOX_FACE_SDF)
