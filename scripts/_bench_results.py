@@ -260,6 +260,8 @@ def _quality_source(when) -> str:
 
 def quality_headline(rows, results=RESULTS) -> str:
     pick = [r for r in rows if all(_same(r[k], v) for k, v in HEADLINE.items())]
+    order = {m: i for i, m in enumerate(dict.fromkeys(r["mesh"] for r in pick))}
+    pick.sort(key=lambda r: (order[r["mesh"]], float(r["w_sdf"] or 0)))  # each mesh's rows together
     when = sorted({r["date"] for r in pick})
     lines = [
         "## Reconstruction quality at the recommended options",
