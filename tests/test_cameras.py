@@ -471,13 +471,14 @@ def test_unknown_folder(tmp_path):
 
 @pytest.mark.slow
 def test_fits_from_each_format_agree(rendered, tmp_path):
-    """The same views through each format fit to the same mesh metric (the
-    formats' files differ only by 8-bit quantisation of the masks): Chamfer
-    distance to the object, in the data's coordinates, within 20 % of the
-    median over the formats (measured: within 4 %). The order of atomic
-    floating-point sums in the backward pass sends a 60-iteration fit down
-    one of a few paths; the test failed once in a CI run against the
-    cameras.json run alone with 10 %, its detail not kept."""
+    """The same views through each format: each format's folder loads into
+    the same cameras (grid frame) and masks (the files differ only by 8-bit
+    quantisation), and each fits the object: Chamfer distance to it, in the
+    data's coordinates, within a factor 1.5 of the median over the formats.
+    The order of atomic floating-point sums in the backward pass sends a
+    60-iteration fit down one of a few paths (in CI runs the formats' CDs
+    spread by up to 22 % around their median), so the fits are compared
+    loosely and the inputs exactly."""
     from mi_flexicubes.fit import fit
     from mi_flexicubes.metrics import mesh_metrics
 
@@ -486,11 +487,19 @@ def test_fits_from_each_format_agree(rendered, tmp_path):
     box = (CENTER - 1.1 * RADII).tolist() + (CENTER + 1.1 * RADII).tolist()
     cfg = FitConfig(res=24, iters=60, image_size=48, batch=3, spp=2, snapshot_every=0, bbox=tuple(box),
                     holdout=5, lr_sdf=0.02, min_iou=0.0)
-    cds = {}
+    cds, first = {}, None
     for fmt, write in WRITERS.items():
         d = tmp_path / fmt.replace(".", "_")
         d.mkdir()
         write(d, cams, masks)
+        views = load_image_folder(str(d), size=cfg.image_size, bbox=box)
+        if first is None:
+            first = views
+        for c0, c1 in zip(first.cameras, views.cameras, strict=True):
+            np.testing.assert_allclose(c1.to_world, c0.to_world, atol=1e-5, err_msg=fmt)
+            assert (c1.width, c1.height) == (c0.width, c0.height) and abs(c1.fov - c0.fov) < 1e-4, fmt
+        for m0, m1 in zip(first.masks, views.masks, strict=True):
+            assert np.max(np.abs(m1 - m0)) <= 1.0 / 255 + 1e-6, fmt
         rep = fit(str(d), str(tmp_path / f"out_{fmt}"), cfg, progress=False)
         import trimesh
 
@@ -500,7 +509,7 @@ def test_fits_from_each_format_agree(rendered, tmp_path):
     print("Chamfer distance by format:", cds)  # shown with pytest -s
     median = float(np.median(list(cds.values())))
     for fmt, cd in cds.items():
-        assert abs(cd - median) < 0.2 * median, cds
+        assert median / 1.5 < cd < 1.5 * median, cds
 
 
 def test_depth_follows_the_frame_and_the_image_size(tmp_path):
