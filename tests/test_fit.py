@@ -484,7 +484,7 @@ def test_the_surface_never_reaches_the_box_and_stays_closed(tmp_path):
     stays closed; the rest of the SDF is left as Adam made it."""
     from helpers import is_closed_manifold
     from mi_flexicubes.grid import Grid
-    from mi_flexicubes.recon.loop import FACE_SDF
+    from mi_flexicubes.shape import BOX_FACE_SDF
 
     res = 16
     p = Grid.create(res).vertex_positions_numpy()
@@ -499,7 +499,7 @@ def test_the_surface_never_reaches_the_box_and_stays_closed(tmp_path):
     assert is_closed_manifold(f1)
     sdf = rec.opt["object.sdf"].numpy()
     face = np.any(np.abs(np.abs(p) - 1.0) < 1e-6, axis=1)
-    assert np.all(sdf[face] >= FACE_SDF) and np.any(sdf[~face] < 0)
+    assert np.all(sdf[face] >= BOX_FACE_SDF) and np.any(sdf[~face] < 0)
 
 
 def dr_width(x):

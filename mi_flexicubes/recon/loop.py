@@ -22,7 +22,7 @@ import mitsuba as mi
 import numpy as np
 
 from .. import render as R
-from ..shape import BOX_FACE_SDF, PARAMS, EmptySurfaceError
+from ..shape import PARAMS, EmptySurfaceError
 from .config import DivergedError
 from .losses import sign_regularizer
 from .progress import Progress, poll_interrupt
@@ -33,11 +33,6 @@ HISTORY_COLUMNS = ("iteration", "loss", "mask", "depth", "l_dev", "sign", "sdf",
 
 #: the optimiser's key of the colour field (:class:`~.appearance.ColorField`)
 COLOR_KEY = "appearance.color"
-
-#: the least SDF of the vertices on the box's faces after each step
-#: (``shape.closed_sdf``'s): they stay outside, so that the surface never
-#: reaches the box and stays closed
-FACE_SDF = BOX_FACE_SDF
 
 
 class Loop:
@@ -94,11 +89,11 @@ class Loop:
 
     def keep_faces_outside(self) -> None:
         """The projection after each Adam step: the SDF of the vertices on the
-        box's faces raised to :data:`FACE_SDF` where it fell below
+        box's faces raised to ``shape.BOX_FACE_SDF`` where it fell below
         (``shape.closed_sdf``; the optimiser's state is kept). A surface that
         reached the box's faces would be open there."""
         k = self.key("sdf")
-        self.opt[k] = self.shape.closed_sdf(self.opt[k], FACE_SDF)
+        self.opt[k] = self.shape.closed_sdf(self.opt[k])
 
     def set_learning_rates(self, factor: float) -> None:
         """Each parameter's learning rate (``lr_sdf``, ``lr_deform``,
