@@ -66,7 +66,8 @@ COLUMNS = {
                        "surface_s", "vertices_s", "quads_s", "dense_share", "error"],
     "octree": ["date", "machine", "mesh", "grid", "leaves", "vertices", "triangles", "surface_cd", "cd", "f1",
                "non_manifold", "boundary_edges", "extract_s"],
-    "octree_fit": ["date", "mesh", "iters", "grid", "triangles", "cd", "f1", "mask_iou", "non_manifold", "seconds"],
+    "octree_fit": ["date", "mesh", "iters", "image_size", "grid", "triangles", "cd", "f1", "in_gt_5deg_pct",
+                   "sa_lt_10deg_pct", "components", "mask_iou", "non_manifold", "seconds"],
     "untangle": ["date", "machine", "fields", "sd", "mode", "tets", "inverted", "vertices_moved", "after_untangle",
                  "at_self_intersection", "steiner_points", "longest_edge_cells", "untangle_s"],
     "kaolin_tets": ["date", "field", "mesh", "tets", "negative_pct", "zero_volume", "volume", "abs_volume",
@@ -484,7 +485,6 @@ def octree_section(rows, results=RESULTS) -> str:
         last = max((r["date"] for r in rs), default=None)
         return [r for r in rs if r["date"] == last], last
     pick, when = latest(rows)
-    fits, when_fit = latest(read_rows("octree_fit", results))
     machine = pick[0]["machine"] if pick else "-"
     lines = [
         "## Adaptive octree versus uniform grids (`scripts/bench_octree.py`)",
@@ -510,17 +510,25 @@ def octree_section(rows, results=RESULTS) -> str:
               f"{_int(r['non_manifold'])} | {_int(r['boundary_edges'])} | {fmt(r['extract_s'], '.3f')} |" for r in pick]
     lines += ["", "The paper's Figure 14 (reconstruction, other units): uniform 32^3 2.1k triangles at CD 4.3, "
               "adaptive 64^3 4.5k at CD 2.5."]
-    if fits:
-        lines += ["", f"In the reconstruction loop (`mi-flexicubes fit`, bundled {fits[0]['mesh']}.obj, 8 views of "
-                  f"128^2 with depth, {fits[0]['iters']} iterations, batch 4; measured {when_fit}): refinement at "
-                  "half the iterations splits the half of the surface cells with the largest running image-loss "
-                  "gradient (`--refine-at`, `--refine-fraction 0.5`). Final inference mesh against the reference "
-                  "(CD and F1 as in its `metrics.json`: the frame of the reference's unit diagonal):", "",
-                  "| grid | triangles | CD | F1 | mask IoU | non-manifold | seconds |",
-                  "|---|---:|---:|---:|---:|---:|---:|"]
+    series = {}
+    for r in read_rows("octree_fit", results):
+        series.setdefault((r["mesh"], r["iters"], r["image_size"]), []).append(r)
+    for (mesh, iters, size), fits in series.items():
+        dates = sorted({r["date"] for r in fits})
+        lines += ["", f"In the reconstruction loop (`mi-flexicubes fit` of {mesh}, 8 views of {size}^2 with depth, "
+                  f"{iters} iterations, batch 4, the fit's other defaults; measured {', '.join(dates)}): a refined "
+                  f"grid splits, at iteration {int(iters) // 2}, the half of its surface cells with the largest "
+                  "running image-loss gradient (`--refine-at`, `--refine-fraction 0.5`). Final mesh.ply against "
+                  "the reference as in its `metrics.json` (the frame of the reference's unit diagonal; IN>5: "
+                  "share of the surface whose normal is more than 5 degrees off the reference's, which is what a "
+                  "faceted surface raises); seconds: the fit's wall time (empty where the finished run was only "
+                  "measured again):", "",
+                  "| grid | triangles | CD | F1 | IN>5 % | SA<10 % | components | mask IoU | non-manifold | seconds |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
         lines += [f"| {r['grid']} | {_int(r['triangles'])} | {fmt(r['cd'], '.3e')} | {fmt(r['f1'], '.3f')} | "
-                  f"{fmt(r['mask_iou'], '.3f')} | {_int(r['non_manifold'])} | {fmt(r['seconds'], '.0f')} |"
-                  for r in fits]
+                  f"{fmt(r['in_gt_5deg_pct'], '.1f')} | {fmt(r['sa_lt_10deg_pct'], '.2f')} | "
+                  f"{_int(r['components'])} | {fmt(r['mask_iou'], '.3f')} | {_int(r['non_manifold'])} | "
+                  f"{fmt(r['seconds'], '.0f')} |" for r in fits]
     return "\n".join(lines)
 
 

@@ -31,7 +31,6 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _bench_meshes import BUNDLED, SHARED, mesh_path  # noqa: E402
 
-from mi_flexicubes import resources  # noqa: E402
 
 
 def _timed(fn, repeats=3):
@@ -110,29 +109,49 @@ def run(names, tols, fine):
     return rows
 
 
-def fit_rows(iters):
-    """Reconstruction of the bundled spot.obj from 8 masks + depth at 128^2:
-    uniform 32^3, uniform 32^3 refined in the loop at half the iterations
-    (--refine-at, half of the surface cells), and uniform 64^3."""
+def parse_grid(token: str):
+    """``(label, res, refine)`` of a ``--fit-grids`` token: ``N`` the uniform
+    N^3 grid, ``Nr`` the N^3 grid refined at half the iterations."""
+    refine = token.endswith("r")
+    n = token[:-1] if refine else token
+    if not n.isdigit() or int(n) < 2:
+        raise ValueError(f"--fit-grids: expected N (a uniform N^3 grid) or Nr (N^3 refined at half the "
+                         f"iterations), N >= 2, got {token!r}")
+    return int(n), refine
+
+
+def fit_rows(name, iters, image_size, grids, runs=None):
+    """Reconstructions of ``name`` from 8 masks + depth at ``image_size``^2
+    (the fit's defaults otherwise), one per grid of ``grids`` (tokens of
+    :func:`parse_grid`): a refined grid splits half of its surface cells at
+    half the iterations (--refine-at, --refine-fraction 0.5). Runs are kept
+    in ``runs`` where given (a finished run there is only measured again:
+    its seconds are then unknown)."""
     import tempfile
 
     from mi_flexicubes.fit import FitConfig, fit
 
     out = []
-    path = resources.demo_mesh()
-    for label, res, refine in (("uniform 32^3", 32, ()), ("32^3, refined at iteration "
-                                                           f"{iters // 2}", 32, (iters // 2,)),
-                               ("uniform 64^3", 64, ())):
+    path = mesh_path(name)
+    for token in grids:
+        res, refine = parse_grid(token)
+        label = f"{res}^3, refined at iteration {iters // 2}" if refine else f"uniform {res}^3"
+        cfg = FitConfig(res=res, iters=iters, image_size=image_size,
+                        **(dict(refine_at=(iters // 2,), refine_fraction=0.5) if refine else {}))
+        run_dir = (os.path.join(runs, f"{name}-{image_size}px-{iters}it-{token}") if runs
+                   else os.path.join(tempfile.mkdtemp(), "run"))
+        fresh = not os.path.isdir(run_dir)
         t = time.perf_counter()
-        rep = fit(path, os.path.join(tempfile.mkdtemp(), "run"),
-                  FitConfig(res=res, iters=iters, views=8, image_size=128, refine_at=refine,
-                            refine_fraction=0.5), progress=False)
+        rep = fit(path, run_dir, cfg, progress=False, resume=not fresh)
+        seconds = time.perf_counter() - t if fresh else None
         m = rep["metrics"]
-        out.append(dict(config=label, faces=rep["faces"], cd=m["cd"], f1=m["f1"],
+        out.append(dict(config=label, faces=rep["faces"], cd=m["cd"], f1=m["f1"], normals=m["in_gt_5deg_pct"],
+                        slivers=m["sa_lt_10deg_pct"], components=m["components"],
                         nm=m["non_manifold_edges"] + m["non_manifold_vertices"], iou=rep["mask_iou"],
-                        seconds=time.perf_counter() - t))
-        print(f"[bench_octree] fit {label:32s} faces {rep['faces']:7d} CD {m['cd']:.3e} IoU {rep['mask_iou']:.3f} "
-              f"{out[-1]['seconds']:.0f} s", flush=True)
+                        seconds=seconds))
+        print(f"[bench_octree] fit {name} {label:32s} faces {rep['faces']:7d} CD {m['cd']:.3e} F1 {m['f1']:.3f} "
+              f"IN>5 {m['in_gt_5deg_pct']:.1f} % IoU {rep['mask_iou']:.3f}"
+              + (f" {seconds:.0f} s" if seconds is not None else " (measured again)"), flush=True)
     return out
 
 
@@ -143,6 +162,15 @@ def main():
     ap.add_argument("--fine", action="store_true", help="also the uniform 128^3 grid")
     ap.add_argument("--fit-iters", type=int, default=300,
                     help="iterations of the reconstruction comparison (0: skip it)")
+    ap.add_argument("--fit-mesh", default="spot", help="the mesh of the reconstruction comparison (default: spot)")
+    ap.add_argument("--fit-image-size", type=int, default=128,
+                    help="width and height of its views in pixels (default: 128)")
+    ap.add_argument("--fit-grids", nargs="+", default=["32", "32r", "64"], metavar="GRID",
+                    help="its grids: N (uniform N^3) or Nr (N^3 refined at half the iterations) (default: 32 32r "
+                         "64)")
+    ap.add_argument("--fit-only", action="store_true", help="only the reconstruction comparison")
+    ap.add_argument("--fit-runs", default=None,
+                    help="keep the comparison's runs in this folder (a finished run there is measured again)")
     from _bench_results import KINDS, store, tables_only, write_tables
     from _bench_runs import add_output_options
 
@@ -150,21 +178,36 @@ def main():
     a = ap.parse_args()
     if tables_only(a, "bench_octree"):
         return 0
+    for token in a.fit_grids:
+        try:
+            parse_grid(token)
+        except ValueError as e:
+            ap.error(str(e))
+    if a.fit_image_size < 8:
+        ap.error(f"--fit-image-size: expected at least 8 pixels, got {a.fit_image_size}")
+    if not os.path.isfile(mesh_path(a.fit_mesh)):
+        ap.error(f"--fit-mesh: expected a mesh of {SHARED} or the bundled spot, got {a.fit_mesh!r}")
     if not os.path.isdir(SHARED):
         print(f"[bench_octree] {SHARED} is absent: using the bundled spot.obj only")
     import platform
 
     day, machine = time.strftime("%Y-%m-%d"), f"{platform.machine()}, {os.cpu_count()} cores"
-    rows = [dict(date=day, machine=machine, mesh=r["mesh"], grid=r["config"], leaves=r["leaves"],
+    rows = [] if a.fit_only else [dict(date=day, machine=machine, mesh=r["mesh"], grid=r["config"], leaves=r["leaves"],
                  vertices=r["vertices"], triangles=r["faces"], surface_cd=r["scd"], cd=r["cd"], f1=r["f1"],
                  non_manifold=r["nm"], boundary_edges=r["boundary"], extract_s=r["seconds"])
-            for r in run(a.meshes, a.tol, a.fine)]
-    store("octree", rows, ["date", "mesh", "grid"], a.results)
+            for r in ([] if a.fit_only else run(a.meshes, a.tol, a.fine))]
+    if rows:
+        store("octree", rows, ["date", "mesh", "grid"], a.results)
     if a.fit_iters:
-        fits = [dict(date=day, mesh="spot", iters=a.fit_iters, grid=r["config"], triangles=r["faces"], cd=r["cd"],
-                     f1=r["f1"], mask_iou=r["iou"], non_manifold=r["nm"], seconds=r["seconds"])
-                for r in fit_rows(a.fit_iters)]
-        store("octree_fit", fits, ["date", "iters", "grid"], a.results)
+        import mi_flexicubes as mf
+
+        mf.select_variant("llvm_ad_rgb")
+        fits = [dict(date=day, mesh=a.fit_mesh, iters=a.fit_iters, image_size=a.fit_image_size, grid=r["config"],
+                     triangles=r["faces"], cd=r["cd"], f1=r["f1"], in_gt_5deg_pct=r["normals"],
+                     sa_lt_10deg_pct=r["slivers"], components=r["components"], mask_iou=r["iou"],
+                     non_manifold=r["nm"], seconds=r["seconds"])
+                for r in fit_rows(a.fit_mesh, a.fit_iters, a.fit_image_size, a.fit_grids, a.fit_runs)]
+        store("octree_fit", fits, ["mesh", "iters", "image_size", "grid"], a.results)
     for p in write_tables(KINDS["bench_octree"], a.results, a.doc):
         print("wrote", p)
     return 0

@@ -83,3 +83,15 @@ def test_run_identity_is_what_a_run_records(tmp_path):
     # iterations and output options are not part of it; an optimisation option is
     assert recorded == run_identity(resources.demo_mesh(), FitConfig(**{**cfg.__dict__, "iters": 7, "tets": True}))
     assert recorded != run_identity(resources.demo_mesh(), FitConfig(**{**cfg.__dict__, "seed": 1}))
+
+
+@pytest.mark.parametrize("args, flag", [(["--fit-grids", "64", "64x"], "--fit-grids"),
+                                        (["--fit-grids", "1r"], "--fit-grids"),
+                                        (["--fit-mesh", "no_such_mesh"], "--fit-mesh"),
+                                        (["--fit-image-size", "4"], "--fit-image-size")])
+def test_octree_benchmark_refuses_bad_fit_options_in_one_line(args, flag):
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "bench_octree.py"), *args],
+                       env=dict(os.environ, PYTHONPATH=ROOT), capture_output=True, text=True, timeout=120)
+    last = r.stderr.strip().splitlines()[-1]
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert last.startswith("bench_octree.py: error: " + flag) and "expected" in last, last
