@@ -34,8 +34,18 @@ main body (the tip of a thin crossguard) is seen inside the masks and stays;
 a floater that every view sees in front of the true surface stays too unless
 depth tells it apart (masks alone cannot).
 
-:func:`component_support` measures, :func:`drop_unsupported` removes. The
-best-supported component is always kept, so the result is never empty.
+A component is also dropped when it is **smaller than the grid resolves**:
+its bounding box's diagonal is below ``min_size`` (two cells in a fit). A
+grid vertex of the other sign than all six of its neighbours makes a closed
+12-triangle surface smaller than a cell (:mod:`mi_flexicubes.bubbles`), and
+a few such vertices a surface of a few dozen triangles. Where that happens
+at the true surface, between the fitted wall and the reference's, the views
+see it inside their masks at the right depth and it passes the support
+test; no real part of the object that small is represented by the grid.
+
+:func:`component_support` measures, :func:`component_sizes` sizes,
+:func:`drop_unsupported` removes. The best-supported component is always
+kept, so the result is never empty.
 """
 
 from __future__ import annotations
@@ -113,25 +123,52 @@ def component_support(vertices, faces, sensors, masks, depths=None, depth_tolera
     return labels, seen, supported
 
 
+def component_sizes(vertices, faces, labels) -> np.ndarray:
+    """(n,) the bounding-box diagonal of each component of ``labels`` (F,)
+    (:func:`component_labels`) of the mesh ``(vertices (V, 3), faces (F,
+    3))``."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    labels = np.asarray(labels, np.int64)
+    n = int(labels.max()) + 1 if len(labels) else 0
+    lo = np.full((n, 3), np.inf)
+    hi = np.full((n, 3), -np.inf)
+    lab = np.repeat(labels, 3)
+    p = v[f.reshape(-1)]
+    np.minimum.at(lo, lab, p)
+    np.maximum.at(hi, lab, p)
+    return np.linalg.norm(hi - lo, axis=1)
+
+
 def drop_unsupported(vertices, faces, sensors, masks, depths=None, depth_tolerance: float = np.inf,
-                     min_pixels: int = 4, min_share: float = 0.5):
+                     min_pixels: int = 4, min_share: float = 0.5, min_size: float = 0.0):
     """``(vertices, faces, report)``: the mesh without its unsupported
-    components (module docstring), unused vertices removed, and a report
-    ``{"components": n, "removed_components": r, "removed_faces": k}``."""
+    components and those whose bounding-box diagonal is below ``min_size``
+    (module docstring; 0: none for size), unused vertices removed, and a
+    report ``{"components": n, "removed_components": r, "removed_faces": k,
+    "too_small": s}`` (``s`` of the ``r``: supported, removed for their
+    size)."""
     v = np.asarray(vertices)
     f = np.asarray(faces, np.int64)
+    if not min_size >= 0:
+        raise ValueError(f"min_size: expected a size >= 0, got {min_size!r}")
     labels, seen, supported = component_support(v, f, sensors, masks, depths, depth_tolerance)
     n = len(seen)
     if n == 0:
-        return v, f, {"components": 0, "removed_components": 0, "removed_faces": 0}
+        return v, f, {"components": 0, "removed_components": 0, "removed_faces": 0, "too_small": 0}
     share = supported / np.maximum(seen, 1)
     keep = (supported >= min_pixels) & (share >= min_share)
-    keep[int(np.argmax(supported))] = True
+    small = component_sizes(v, f, labels) < min_size
+    too_small = keep & small
+    keep &= ~small
+    best = int(np.argmax(supported))
+    too_small[best] = False
+    keep[best] = True
     kept = keep[labels]
     f2 = f[kept]
     used = np.zeros(len(v), bool)
     used[f2.reshape(-1)] = True
     remap = np.cumsum(used) - 1
     report = {"components": int(n), "removed_components": int(n - keep.sum()),
-              "removed_faces": int((~kept).sum())}
+              "removed_faces": int((~kept).sum()), "too_small": int(too_small.sum())}
     return v[used], remap[f2], report

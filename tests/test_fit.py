@@ -704,7 +704,8 @@ def test_floaters_are_removed_by_default_and_reported(tmp_path):
     assert both["metrics"]["components"] == kept["metrics"]["components"] + 2
     rec.cfg = FitConfig(**{**cfg.__dict__, "drop_floaters": True})
     clean = rec.finish()
-    assert clean["floaters"]["removed_components"] == both["floaters"]["unsupported_components"]
+    assert clean["floaters"]["removed_components"] == (both["floaters"]["unsupported_components"]
+                                                        + both["floaters"]["too_small"])
     assert clean["floaters"]["components"] == both["metrics"]["components"]
     assert clean["metrics"]["components"] == both["metrics"]["components"] - clean["floaters"]["removed_components"]
     assert clean["faces"] == both["faces"] - clean["floaters"]["removed_faces"]

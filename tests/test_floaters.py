@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from mi_flexicubes.floaters import component_labels, component_support, drop_unsupported
+from mi_flexicubes.floaters import component_labels, component_sizes, component_support, drop_unsupported
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +65,7 @@ def test_hidden_and_outside_components_go_seen_parts_stay(views):
     assert supported[by_part[0]] > 0 and supported[by_part[1]] > 0
     v2, f2, report = drop_unsupported(v, f, views, masks)
     assert report == {"components": 4, "removed_components": 2,
-                      "removed_faces": len(inside[1]) + len(outside[1])}
+                      "removed_faces": len(inside[1]) + len(outside[1]), "too_small": 0}
     assert len(f2) == len(body[1]) + len(part[1])
     assert np.allclose(np.sort(v2, axis=0), np.sort(np.concatenate([body[0], part[0]]), axis=0))
     assert f2.max() == len(v2) - 1
@@ -94,3 +94,29 @@ def test_the_best_supported_component_always_stays(views):
     assert len(f2) == len(body[1]) and r["removed_components"] == 0
     with pytest.raises(ValueError, match="masks"):
         component_support(*body, views, empty[:2])
+
+
+def test_a_supported_piece_smaller_than_min_size_goes(views):
+    """A bubble on the surface (seen inside the masks, at the right depth)
+    passes the support test; below ``min_size`` it goes, a real part above
+    it stays, and the best-supported component stays whatever its size."""
+    from mi_flexicubes.floaters import first_hits
+
+    body = _sphere((0, 0, 0), 0.6)
+    part = _sphere((0.85, 0, 0), 0.12, sub=1)  # diagonal about 0.42
+    bubble = _sphere((0, 0, 0.62), 0.03, sub=1)  # diagonal about 0.1, half out of the body
+    ref = _join(body, part)
+    v, f = _join(body, part, bubble)
+    masks, depths = _masks(views, v, f), [t for _, t in first_hits(v, f, views)]
+    labels = component_labels(v, f)
+    sizes = component_sizes(v, f, labels)
+    assert sizes[labels[-1]] == pytest.approx(np.linalg.norm(np.ptp(bubble[0], axis=0)))
+    _, _, r = drop_unsupported(v, f, views, masks, depths, depth_tolerance=0.05)
+    assert r["removed_components"] == 0 and r["too_small"] == 0  # supported
+    v2, f2, r = drop_unsupported(v, f, views, masks, depths, depth_tolerance=0.05, min_size=0.2)
+    assert r == {"components": 3, "removed_components": 1, "removed_faces": len(bubble[1]), "too_small": 1}
+    assert len(f2) == len(ref[1])
+    _, f3, r = drop_unsupported(*body, views, _masks(views, *body), min_size=10.0)
+    assert len(f3) == len(body[1]) and r["too_small"] == 0
+    with pytest.raises(ValueError, match="min_size"):
+        drop_unsupported(v, f, views, masks, min_size=-1.0)

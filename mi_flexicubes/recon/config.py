@@ -115,10 +115,11 @@ class FitConfig:
     drop_bubbles: bool = _opt(False, "write the final outputs without bubbles (12-triangle closed surfaces "
                               "around single grid vertices of the other sign than all six neighbours)")
     drop_floaters: bool = _opt(True, "write mesh.ply without the connected components that no training view "
-                               "supports", flag="keep-floaters",
+                               "supports, nor those smaller than two cells", flag="keep-floaters",
                                flag_help="keep in mesh.ply the connected components that no training view "
-                               "supports (removed by default: hidden from every view, or seen mostly where the "
-                               "reference masks, and its depth where used, say there is no surface)")
+                               "supports and those smaller than two cells (removed by default: hidden from every "
+                               "view, or seen mostly where the reference masks, and its depth where used, say "
+                               "there is no surface; or a bounding box under two cells across, a bubble)")
     split: str = _opt("angle", "how mesh.ply splits each quad into two triangles: angle (the diagonal whose "
                       "triangles have the larger smallest angle) or gamma (the paper's: the larger product of "
                       "the cells' gamma weights)", kind="choice", choices=SPLITS)

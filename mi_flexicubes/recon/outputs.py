@@ -3,7 +3,8 @@
 * :func:`finish`: the final outputs, from the final parameters: ``mesh.ply``
   and ``mesh.obj`` (the inference split, in the reference's coordinates;
   without bubbles with ``drop_bubbles``; without the components no
-  training view supports unless ``drop_floaters`` is off:
+  training view supports, and those smaller than the grid resolves,
+  unless ``drop_floaters`` is off:
   :func:`remove_floaters`; quads split by ``split``; the short edges of
   needle triangles collapsed unless ``collapse_slivers`` is off:
   :func:`collapse_needles`), with ``tets`` ``tets.msh`` (of the field: its
@@ -13,7 +14,8 @@
   PSNR of the colour renders likewise, ``psnr`` and ``heldout_psnr``,
   ``mesh.ply`` with vertex colours and ``renders/rgb_NNN.png``; ``converged``
   against ``min_iou`` with a ``warning`` below it, ``floaters``: the
-  components, the unsupported ones and those removed, with their faces;
+  components, the unsupported ones, the supported ones too small
+  (``too_small``) and those removed, with their faces;
   ``slivers``: the split, the edges collapsed and the share of triangles
   with an angle under 10 degrees after the split, before and after the
   collapse),
@@ -159,9 +161,16 @@ def write_mesh(out, vertices, faces, colors=None) -> None:
         os.replace(tmp, path)
 
 
+#: components whose bounding-box diagonal is below this many cells (the
+#: finest leaf's side on an octree) are smaller than the grid resolves:
+#: removed from mesh.ply with the floaters (:mod:`mi_flexicubes.floaters`)
+MIN_COMPONENT_CELLS = 2.0
+
+
 def remove_floaters(run, vertices, faces):
     """``(vertices, faces, report)``: the mesh (grid frame) without the
-    components that no training view supports
+    components that no training view supports and those smaller than
+    :data:`MIN_COMPONENT_CELLS` cells
     (:func:`~mi_flexicubes.floaters.drop_unsupported` over the training
     views' sensors and reference masks, and their depth where the fit uses
     it, within two cells)."""
@@ -170,8 +179,9 @@ def remove_floaters(run, vertices, faces):
     views = [int(i) for i in run.train]
     sensors = run.scene.sensors()
     depths = None if run.ref_depth is None else [run.ref_depth[i] for i in views]
+    cell = 2.0 / run.cfg.res if run.shape.octree is None else float(run.shape.octree.leaf_sizes.min())
     return drop_unsupported(vertices, faces, [sensors[i] for i in views], [run.ref_mask[i] for i in views],
-                            depths, depth_tolerance=2 * 2.0 / run.cfg.res)
+                            depths, depth_tolerance=2 * 2.0 / run.cfg.res, min_size=MIN_COMPONENT_CELLS * cell)
 
 
 def write_tets(path, shape, sdf, scale, center) -> dict:
@@ -278,7 +288,7 @@ def finish(run) -> dict:
     floaters = None
     if len(f):  # found either way; removed unless drop_floaters is off
         v2, f2, floaters = remove_floaters(run, v, f)
-        floaters["unsupported_components"] = floaters["removed_components"]
+        floaters["unsupported_components"] = floaters["removed_components"] - floaters["too_small"]
         if cfg.drop_floaters:
             v, f = v2, f2
         else:
