@@ -260,9 +260,12 @@ def _quality_source(when) -> str:
 
 
 def quality_headline(rows, results=RESULTS) -> str:
-    pick = [r for r in rows if all(_same(r[k], v) for k, v in HEADLINE.items())]
-    order = {m: i for i, m in enumerate(dict.fromkeys(r["mesh"] for r in pick))}
-    pick.sort(key=lambda r: (order[r["mesh"]], float(r["w_sdf"] or 0)))  # each mesh's rows together
+    # the open references have their own section (their far share)
+    pick = [r for r in rows if all(_same(r[k], v) for k, v in HEADLINE.items()) and r["mesh"] not in OPEN]
+    # each mesh's rows together: the shared meshes, then the thin shapes
+    order = {m: (m in THIN, THIN.index(m) if m in THIN else 0, i)
+             for i, m in enumerate(dict.fromkeys(r["mesh"] for r in pick))}
+    pick.sort(key=lambda r: (order[r["mesh"]], float(r["w_sdf"] or 0)))
     when = sorted({r["date"] for r in pick})
     lines = [
         "## Reconstruction quality at the recommended options",
@@ -514,6 +517,7 @@ def octree_section(rows, results=RESULTS) -> str:
     for r in read_rows("octree_fit", results):
         series.setdefault((r["mesh"], r["iters"], r["image_size"]), []).append(r)
     for (mesh, iters, size), fits in series.items():
+        fits = sorted(fits, key=lambda r: _num(r["triangles"]) or 0)  # by size: compare at a face count
         dates = sorted({r["date"] for r in fits})
         lines += ["", f"In the reconstruction loop (`mi-flexicubes fit` of {mesh}, 8 views of {size}^2 with depth, "
                   f"{iters} iterations, batch 4, the fit's other defaults; measured {', '.join(dates)}): a refined "
@@ -522,13 +526,18 @@ def octree_section(rows, results=RESULTS) -> str:
                   "the reference as in its `metrics.json` (the frame of the reference's unit diagonal; IN>5: "
                   "share of the surface whose normal is more than 5 degrees off the reference's, which is what a "
                   "faceted surface raises); seconds: the fit's wall time (empty where the finished run was only "
-                  "measured again):", "",
+                  "measured again). Sorted by triangles:", "",
                   "| grid | triangles | CD | F1 | IN>5 % | SA<10 % | components | mask IoU | non-manifold | seconds |",
                   "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
         lines += [f"| {r['grid']} | {_int(r['triangles'])} | {fmt(r['cd'], '.3e')} | {fmt(r['f1'], '.3f')} | "
                   f"{fmt(r['in_gt_5deg_pct'], '.1f')} | {fmt(r['sa_lt_10deg_pct'], '.2f')} | "
                   f"{_int(r['components'])} | {fmt(r['mask_iou'], '.3f')} | {_int(r['non_manifold'])} | "
                   f"{fmt(r['seconds'], '.0f')} |" for r in fits]
+        floor = next((r for r in read_rows("metric_floor", results) if r["mesh"] == mesh), None)
+        if floor:
+            lines += ["", f"{mesh} against itself (a perfect fit's score, "
+                      f"[results/metric_floor.md](results/metric_floor.md)): CD {fmt(floor['cd'], '.3e')}, "
+                      f"F1 {fmt(floor['f1'], '.3f')}, IN>5 {fmt(floor['in_gt_5deg_pct'], '.1f')} %."]
     return "\n".join(lines)
 
 
