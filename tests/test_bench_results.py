@@ -88,7 +88,9 @@ def test_run_identity_is_what_a_run_records(tmp_path):
 @pytest.mark.parametrize("args, flag", [(["--fit-grids", "64", "64x"], "--fit-grids"),
                                         (["--fit-grids", "1r"], "--fit-grids"),
                                         (["--fit-mesh", "no_such_mesh"], "--fit-mesh"),
-                                        (["--fit-image-size", "4"], "--fit-image-size")])
+                                        (["--fit-image-size", "4"], "--fit-image-size"),
+                                        (["--fit-iters", "-5"], "--fit-iters"),
+                                        (["--meshes", "no_such_mesh"], "--meshes")])
 def test_octree_benchmark_refuses_bad_fit_options_in_one_line(args, flag):
     r = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "bench_octree.py"), *args],
                        env=dict(os.environ, PYTHONPATH=ROOT), capture_output=True, text=True, timeout=120)
