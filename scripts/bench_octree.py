@@ -157,8 +157,8 @@ def fit_rows(name, iters, image_size, grids, runs=None):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--meshes", nargs="+", default=["spot", "bob_tri"],
-                    help="meshes of the extraction comparison (default: spot bob_tri)")
+    ap.add_argument("--meshes", nargs="+", default=None,
+                    help="meshes of the extraction comparison (default: spot bob_tri, those present)")
     ap.add_argument("--tol", type=float, nargs="+", default=[0.1, 0.05, 0.03],
                     help="refine_by_sdf tolerances of its octrees (default: 0.1 0.05 0.03)")
     ap.add_argument("--fine", action="store_true", help="also the uniform 128^3 grid")
@@ -189,9 +189,11 @@ def main():
         ap.error(f"--fit-iters: expected 0 (no fits) or more iterations, got {a.fit_iters}")
     if a.fit_iters == 1 and any(t.endswith("r") for t in a.fit_grids):
         ap.error("--fit-iters: expected at least 2 iterations (a refined grid splits at half of them), got 1")
-    missing = [m for m in a.meshes if not os.path.isfile(mesh_path(m))]
-    if missing and not a.fit_only:
+    missing = [m for m in a.meshes or () if not os.path.isfile(mesh_path(m))]
+    if missing:
         ap.error(f"--meshes: expected meshes of {SHARED} or the bundled spot, got {', '.join(missing)}")
+    if a.meshes is None:  # the defaults that are here (the bundled spot only without the shared folder)
+        a.meshes = [m for m in ("spot", "bob_tri") if os.path.isfile(mesh_path(m))]
     if a.fit_image_size < 8:
         ap.error(f"--fit-image-size: expected at least 8 pixels, got {a.fit_image_size}")
     if not os.path.isfile(mesh_path(a.fit_mesh)):
