@@ -513,6 +513,7 @@ def octree_section(rows, results=RESULTS) -> str:
               f"{_int(r['non_manifold'])} | {_int(r['boundary_edges'])} | {fmt(r['extract_s'], '.3f')} |" for r in pick]
     lines += ["", "The paper's Figure 14 (reconstruction, other units): uniform 32^3 2.1k triangles at CD 4.3, "
               "adaptive 64^3 4.5k at CD 2.5."]
+    floors = {r["mesh"]: r for r in read_rows("metric_floor", results)}
     series = {}
     for r in read_rows("octree_fit", results):
         series.setdefault((r["mesh"], r["iters"], r["image_size"]), []).append(r)
@@ -533,7 +534,7 @@ def octree_section(rows, results=RESULTS) -> str:
                   f"{fmt(r['in_gt_5deg_pct'], '.1f')} | {fmt(r['sa_lt_10deg_pct'], '.2f')} | "
                   f"{_int(r['components'])} | {fmt(r['mask_iou'], '.3f')} | {_int(r['non_manifold'])} | "
                   f"{fmt(r['seconds'], '.0f')} |" for r in fits]
-        floor = next((r for r in read_rows("metric_floor", results) if r["mesh"] == mesh), None)
+        floor = floors.get(mesh)
         if floor:
             lines += ["", f"{mesh} against itself (a perfect fit's score, "
                       f"[results/metric_floor.md](results/metric_floor.md)): CD {fmt(floor['cd'], '.3e')}, "

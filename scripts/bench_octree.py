@@ -32,7 +32,6 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _bench_meshes import BUNDLED, SHARED, mesh_path  # noqa: E402
 
 
-
 def _timed(fn, repeats=3):
     import drjit as dr
 
@@ -110,7 +109,7 @@ def run(names, tols, fine):
 
 
 def parse_grid(token: str):
-    """``(label, res, refine)`` of a ``--fit-grids`` token: ``N`` the uniform
+    """``(res, refine)`` of a ``--fit-grids`` token: ``N`` the uniform
     N^3 grid, ``Nr`` the N^3 grid refined at half the iterations."""
     refine = token.endswith("r")
     n = token[:-1] if refine else token
@@ -180,14 +179,13 @@ def main():
     a = ap.parse_args()
     if tables_only(a, "bench_octree"):
         return 0
-    for token in a.fit_grids:
-        try:
-            parse_grid(token)
-        except ValueError as e:
-            ap.error(str(e))
+    try:
+        grids = [parse_grid(token) for token in a.fit_grids]
+    except ValueError as e:
+        ap.error(str(e))
     if a.fit_iters < 0:
         ap.error(f"--fit-iters: expected 0 (no fits) or more iterations, got {a.fit_iters}")
-    if a.fit_iters == 1 and any(t.endswith("r") for t in a.fit_grids):
+    if a.fit_iters == 1 and any(refine for _, refine in grids):
         ap.error("--fit-iters: expected at least 2 iterations (a refined grid splits at half of them), got 1")
     missing = [m for m in a.meshes or () if not os.path.isfile(mesh_path(m))]
     if missing:
@@ -203,7 +201,7 @@ def main():
     import platform
 
     day, machine = time.strftime("%Y-%m-%d"), f"{platform.machine()}, {os.cpu_count()} cores"
-    rows = [] if a.fit_only else [dict(date=day, machine=machine, mesh=r["mesh"], grid=r["config"], leaves=r["leaves"],
+    rows = [dict(date=day, machine=machine, mesh=r["mesh"], grid=r["config"], leaves=r["leaves"],
                  vertices=r["vertices"], triangles=r["faces"], surface_cd=r["scd"], cd=r["cd"], f1=r["f1"],
                  non_manifold=r["nm"], boundary_edges=r["boundary"], extract_s=r["seconds"])
             for r in ([] if a.fit_only else run(a.meshes, a.tol, a.fine))]

@@ -179,9 +179,10 @@ def remove_floaters(run, vertices, faces):
     views = [int(i) for i in run.train]
     sensors = run.scene.sensors()
     depths = None if run.ref_depth is None else [run.ref_depth[i] for i in views]
-    cell = 2.0 / run.cfg.res if run.shape.octree is None else float(run.shape.octree.leaf_sizes.min())
+    root = 2.0 / run.cfg.res  # the grid's cell (the octree's root cell)
+    cell = root if run.shape.octree is None else float(run.shape.octree.leaf_sizes.min())
     return drop_unsupported(vertices, faces, [sensors[i] for i in views], [run.ref_mask[i] for i in views],
-                            depths, depth_tolerance=2 * 2.0 / run.cfg.res, min_size=MIN_COMPONENT_CELLS * cell)
+                            depths, depth_tolerance=2 * root, min_size=MIN_COMPONENT_CELLS * cell)
 
 
 def write_tets(path, shape, sdf, scale, center) -> dict:
